@@ -1,0 +1,1 @@
+"""The ``comani`` command line (typer)."""

@@ -1,0 +1,116 @@
+"""The one policy protocol every CoMani policy implements (scripted expert, GraphPoint, baselines,
+a policy served over a websocket).
+
+A policy is reset with the active (sub)task and then asked for action chunks::
+
+    policy.reset(instruction="Put the bowl on the plate.", graph=subtask)
+    out = policy.infer(obs)        # {"actions": (H, 7) array, "progress": float (optional)}
+
+It is the openpi shape (``infer(obs) -> {"actions": ...}`` plus ``reset()``), so it also works
+over a wire; ``select_action`` (LeRobot's name) is provided by :class:`ChunkedPolicy` for callers
+that want one action at a time.
+
+Observation keys (numpy arrays; world frame unless noted; see ``comani.sim.state`` for axes):
+
+=====================  ==========  ==========================================================
+key                    shape       meaning
+=====================  ==========  ==========================================================
+``eef_pos``            (3,)        tool-centre-point position
+``eef_quat``           (4,)        TCP orientation, wxyz
+``gripper_opening``    (1,)        fingertip distance, metres
+``joint_pos``          (7,)        arm joint angles
+``object_poses``       (K, 7)      privileged poses (pos, wxyz) in ``object_names`` order
+``object_names``       (K,)        entity names for ``object_poses``
+``knob_angle``         (1,)        stove knob hinge angle, rad
+``actor_points``       (6, 3)      gripper keypoints (root, 2 finger bases, 2 tips, TCP), camera
+``patient_points``     (32, 3)     points sampled on the patient, camera frame
+``target_points``      (32, 3)     points on the target (zeros for rotate), camera frame
+``scene_points``       (N, 3)      whole-scene point cloud, camera frame (DP3)
+``rgb``                (H, W, 3)   uint8 image of the default camera
+``depth``              (H, W)      metres
+``cam_extrinsics``     (4, 4)      camera-to-world transform
+``cam_intrinsics``     (3, 3)      pinhole intrinsics
+=====================  ==========  ==========================================================
+
+Only what a policy lists in :attr:`Policy.observation_keys` is guaranteed to be present: the
+evaluator renders and perceives only what someone reads.
+
+Actions are 7-vectors: absolute TCP target position (3, world), absolute orientation as an
+axis-angle vector (3, world), and the gripper command in [-1, 1] (+1 closes).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from comani.tasks.registry import Subtask
+
+ACTION_DIM = 7
+
+#: Keys that cost nothing to provide (read off the simulator state).
+PROPRIO_KEYS = frozenset(
+    {"eef_pos", "eef_quat", "gripper_opening", "joint_pos", "object_poses", "object_names",
+     "knob_angle"}
+)
+
+
+@runtime_checkable
+class Policy(Protocol):
+    """What the evaluator talks to."""
+
+    #: Observation keys this policy reads (beyond the proprioceptive ones, which always come).
+    observation_keys: frozenset[str]
+
+    def reset(self, instruction: str, graph: Subtask) -> None:
+        """Start a new (sub)task: forget history, take the new language and entity roles."""
+
+    def infer(self, obs: Mapping[str, Any]) -> dict[str, Any]:
+        """Return ``{"actions": (H, 7) array}`` and optionally ``"progress"`` in [0, 1]."""
+
+
+class PolicyOutputError(ValueError):
+    """A policy returned something the evaluator cannot execute (NaN, wrong shape, ...)."""
+
+
+def validate_output(out: Mapping[str, Any]) -> tuple[np.ndarray, float | None]:
+    """Check a policy's answer; return the (H, 7) action chunk and the progress (or None)."""
+    if not isinstance(out, Mapping) or "actions" not in out:
+        raise PolicyOutputError("policy.infer must return a mapping with an 'actions' entry")
+    actions = np.asarray(out["actions"], dtype=float)
+    if actions.ndim == 1:
+        actions = actions[None]
+    if actions.ndim != 2 or actions.shape[1] != ACTION_DIM or actions.shape[0] == 0:
+        raise PolicyOutputError(
+            f"actions must have shape (H, {ACTION_DIM}), got {tuple(actions.shape)}"
+        )
+    if not np.all(np.isfinite(actions)):
+        raise PolicyOutputError("actions contain NaN or inf")
+    progress = out.get("progress")
+    if progress is not None:
+        progress = float(np.asarray(progress).reshape(-1)[0])
+        if not np.isfinite(progress):
+            raise PolicyOutputError("progress is NaN or inf")
+    return actions, progress
+
+
+class ChunkedPolicy:
+    """Adds LeRobot-style ``select_action`` (one action per call) on top of ``infer``."""
+
+    def __init__(self, policy: Policy, execute: int | None = None) -> None:
+        self.policy = policy
+        self.execute = execute
+        self._queue: list[np.ndarray] = []
+        self.last_progress: float | None = None
+
+    def reset(self, instruction: str, graph: Subtask) -> None:
+        self._queue.clear()
+        self.policy.reset(instruction, graph)
+
+    def select_action(self, obs: Mapping[str, Any]) -> np.ndarray:
+        if not self._queue:
+            actions, self.last_progress = validate_output(self.policy.infer(obs))
+            self._queue = list(actions[: self.execute or len(actions)])
+        return self._queue.pop(0)

@@ -1,0 +1,1 @@
+"""Policies that plug into CoMani through :mod:`comani.protocol`."""

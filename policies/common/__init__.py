@@ -1,0 +1,1 @@
+"""Pieces shared by GraphPoint and the baselines (language encoder, normalisation, ...)."""
