@@ -7,8 +7,15 @@ imported inside the commands, so ``comani --help`` and ``comani tasks`` stay fas
 from __future__ import annotations
 
 import importlib
+import os
+import sys
 
 import typer
+
+try:  # typer >= 0.20 vendors click; older ones use the click package
+    from typer._click import exceptions as click_exceptions
+except ImportError:  # pragma: no cover
+    from click import exceptions as click_exceptions
 
 from comani import __version__
 
@@ -32,8 +39,9 @@ def _version(value: bool) -> None:
 
 @app.callback()
 def _root(
-    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
-                                 help="Print the version and exit."),
+    version: bool = typer.Option(
+        False, "--version", callback=_version, is_eager=True, help="Print the version and exit."
+    ),
 ) -> None:
     """CoMani benchmark toolkit."""
 
@@ -42,9 +50,38 @@ for _name in COMMAND_MODULES:
     importlib.import_module(_name).register(app)
 
 
-def main() -> None:
-    app()
+#: Errors that come from what the user typed or pointed at (a bad task, a corrupt file): shown as
+#: one line. Anything else is a bug and keeps its traceback. COMANI_DEBUG=1 shows tracebacks always.
+USER_ERRORS = (ValueError, LookupError, FileNotFoundError, PermissionError)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the CLI; errors become one line (``Error: ...``) and exit code 2."""
+    try:
+        result = app(args=argv, standalone_mode=False)
+    except typer.Abort:
+        typer.echo("Aborted.", err=True)
+        return 130
+    except click_exceptions.ClickException as exc:
+        if type(exc).__name__ == "NoArgsIsHelpError":
+            return 0
+        hint = f" (see '{exc.ctx.command_path} --help')" if getattr(exc, "ctx", None) else ""
+        message = exc.format_message().replace("Value error, ", "")
+        typer.echo(f"Error: {message}{hint}", err=True)
+        return exc.exit_code
+    except USER_ERRORS as exc:
+        if os.environ.get("COMANI_DEBUG"):
+            raise
+        message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
+        typer.echo(f"Error: {message}", err=True)
+        return 2
+    return result if isinstance(result, int) else 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
+
+
+def run() -> None:
+    """Console-script entry point."""
+    sys.exit(main())

@@ -52,8 +52,15 @@ ACTION_DIM = 7
 
 #: Keys that cost nothing to provide (read off the simulator state).
 PROPRIO_KEYS = frozenset(
-    {"eef_pos", "eef_quat", "gripper_opening", "joint_pos", "object_poses", "object_names",
-     "knob_angle"}
+    {
+        "eef_pos",
+        "eef_quat",
+        "gripper_opening",
+        "joint_pos",
+        "object_poses",
+        "object_names",
+        "knob_angle",
+    }
 )
 
 

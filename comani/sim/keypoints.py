@@ -21,8 +21,14 @@ import numpy as np
 ROOT_DEPTH = 0.105
 BASE_DEPTH = 0.055
 BASE_HALF_WIDTH = 0.04
-KEYPOINT_NAMES = ("root", "finger_base_left", "finger_base_right", "fingertip_left",
-                  "fingertip_right", "tcp")
+KEYPOINT_NAMES = (
+    "root",
+    "finger_base_left",
+    "finger_base_right",
+    "fingertip_left",
+    "fingertip_right",
+    "tcp",
+)
 #: Keypoints whose position does not depend on the finger opening (used for pose recovery).
 RIGID_KEYPOINTS = (0, 1, 2, 5)
 

@@ -19,8 +19,24 @@ from comani.tasks.registry import (
 from comani.tasks.vocabulary import SCENE_OBJECTS, Action, Entity, Modifier, Role, Split, Suite
 
 __all__ = [
-    "SCENE_OBJECTS", "Action", "CodeId", "Entity", "GrammarParser", "InstructionParseError",
-    "InstructionParser", "Modifier", "PaperIndex", "Role", "Split", "Subtask", "Suite", "Task",
-    "all_tasks", "get_task", "parse_instruction", "parse_task_list", "parse_task_ref",
+    "SCENE_OBJECTS",
+    "Action",
+    "CodeId",
+    "Entity",
+    "GrammarParser",
+    "InstructionParseError",
+    "InstructionParser",
+    "Modifier",
+    "PaperIndex",
+    "Role",
+    "Split",
+    "Subtask",
+    "Suite",
+    "Task",
+    "all_tasks",
+    "get_task",
+    "parse_instruction",
+    "parse_task_list",
+    "parse_task_ref",
     "suite_tasks",
 ]

@@ -26,7 +26,7 @@ class PaperIndex:
     def __str__(self) -> str:
         return f"{self.suite.value}:{self.value}"
 
-    def __index__(self) -> int:  # pragma: no cover - guard
+    def __index__(self) -> int:
         raise TypeError("PaperIndex is not an int; use .value where a number is really meant")
 
 
@@ -43,7 +43,7 @@ class CodeId:
     def __str__(self) -> str:
         return f"{self.suite.value} code:{self.value}"
 
-    def __index__(self) -> int:  # pragma: no cover - guard
+    def __index__(self) -> int:
         raise TypeError("CodeId is not an int; use .value where a number is really meant")
 
 

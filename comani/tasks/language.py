@@ -36,8 +36,14 @@ _ENTITY_PHRASES: dict[str, Entity] = {
     "wine bottle": Entity.WINE_BOTTLE,
     "bottle": Entity.WINE_BOTTLE,
 }
-_ACTIONS: dict[str, Action] = {"put": Action.PUT, "place": Action.PUT, "sweep": Action.SWEEP,
-                               "push": Action.SWEEP, "rotate": Action.ROTATE, "turn": Action.ROTATE}
+_ACTIONS: dict[str, Action] = {
+    "put": Action.PUT,
+    "place": Action.PUT,
+    "sweep": Action.SWEEP,
+    "push": Action.SWEEP,
+    "rotate": Action.ROTATE,
+    "turn": Action.ROTATE,
+}
 _RELATIONS: dict[str, Modifier] = {
     "to the right of": Modifier.RIGHT,
     "right of": Modifier.RIGHT,
@@ -61,9 +67,12 @@ class InstructionParser(Protocol):
 
 def vocabulary_help() -> str:
     return (
-        "understood: actions " + ", ".join(sorted(_ACTIONS))
-        + "; relations " + ", ".join(f"'{r}'" for r in _RELATIONS)
-        + ", and 'right' after rotate; entities " + ", ".join(sorted(_ENTITY_PHRASES))
+        "understood: actions "
+        + ", ".join(sorted(_ACTIONS))
+        + "; relations "
+        + ", ".join(f"'{r}'" for r in _RELATIONS)
+        + ", and 'right' after rotate; entities "
+        + ", ".join(sorted(_ENTITY_PHRASES))
         + "; steps joined by '→', '->', ';' or 'then'"
     )
 
@@ -86,8 +95,11 @@ class GrammarParser:
         patient, rest = self._entity(rest, whole)
         if action is Action.ROTATE:
             if rest != ["right"]:
-                raise self._error(whole, " ".join(rest) or "(nothing)",
-                                  "rotate takes a direction: 'rotate the <entity> right'")
+                raise self._error(
+                    whole,
+                    " ".join(rest) or "(nothing)",
+                    "rotate takes a direction: 'rotate the <entity> right'",
+                )
             return Subtask(action, Modifier.RIGHT, patient, None, _canonical(step))
         modifier, rest = self._relation(rest, whole)
         target, rest = self._entity(rest, whole)
@@ -113,7 +125,9 @@ class GrammarParser:
 
     @staticmethod
     def _error(whole: str, found: str, why: str) -> InstructionParseError:
-        return InstructionParseError(f"cannot parse {whole!r}: {why}, found '{found}'; {vocabulary_help()}")
+        return InstructionParseError(
+            f"cannot parse {whole!r}: {why}, found '{found}'; {vocabulary_help()}"
+        )
 
 
 def _canonical(step: str) -> str:

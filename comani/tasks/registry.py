@@ -70,7 +70,9 @@ class Task:
         """Number of OOD atomic subtasks (CoMani-Seq grouping; 0 or 1 for atomic tasks)."""
         if not self.is_sequence:
             return int(self.split is Split.OOD)
-        return sum(get_task(Suite.MOD, s.atomic).split is Split.OOD for s in self.subtasks if s.atomic)
+        return sum(
+            get_task(Suite.MOD, s.atomic).split is Split.OOD for s in self.subtasks if s.atomic
+        )
 
     @property
     def id_ood(self) -> str:
@@ -136,12 +138,37 @@ _ACT_ROWS: tuple[tuple[int, int, str, Split], ...] = (
 
 #: paper index, code ID, sequence text as printed, atomic CoMani-Mod paper indices.
 _SEQ_ROWS: tuple[tuple[int, int, str, tuple[int, int, int]], ...] = (
-    (0, 2, "Wine bottle on stove → cream cheese right of plate → bowl on wooden cabinet", (9, 6, 1)),
-    (1, 3, "Wine bottle right of stove → cream cheese right of plate → bowl on wooden cabinet", (10, 6, 1)),
+    (
+        0,
+        2,
+        "Wine bottle on stove → cream cheese right of plate → bowl on wooden cabinet",
+        (9, 6, 1),
+    ),
+    (
+        1,
+        3,
+        "Wine bottle right of stove → cream cheese right of plate → bowl on wooden cabinet",
+        (10, 6, 1),
+    ),
     (2, 0, "Wine bottle on stove → bowl on plate → cream cheese on wooden cabinet", (9, 12, 5)),
-    (3, 1, "Wine bottle right of stove → bowl on plate → cream cheese on wooden cabinet", (10, 12, 5)),
-    (4, 4, "Cream cheese right of plate → bowl on stove → wine bottle on wooden cabinet", (6, 0, 16)),
-    (5, 5, "Cream cheese right of plate → bowl right of stove → wine bottle on wooden cabinet", (6, 13, 16)),
+    (
+        3,
+        1,
+        "Wine bottle right of stove → bowl on plate → cream cheese on wooden cabinet",
+        (10, 12, 5),
+    ),
+    (
+        4,
+        4,
+        "Cream cheese right of plate → bowl on stove → wine bottle on wooden cabinet",
+        (6, 0, 16),
+    ),
+    (
+        5,
+        5,
+        "Cream cheese right of plate → bowl right of stove → wine bottle on wooden cabinet",
+        (6, 13, 16),
+    ),
 )
 
 
@@ -166,13 +193,25 @@ def _seq_tasks(mod: tuple[Task, ...]) -> tuple[Task, ...]:
         for index in atomic:
             (step,) = by_paper[index].subtasks
             subtasks.append(
-                Subtask(step.action, step.modifier, step.patient, step.target,
-                        step.instruction, atomic=PaperIndex(Suite.MOD, index))
+                Subtask(
+                    step.action,
+                    step.modifier,
+                    step.patient,
+                    step.target,
+                    step.instruction,
+                    atomic=PaperIndex(Suite.MOD, index),
+                )
             )
         split = Split.OOD if any(by_paper[i].split is Split.OOD for i in atomic) else Split.ID
         tasks.append(
-            Task(Suite.SEQ, PaperIndex(Suite.SEQ, paper), CodeId(Suite.SEQ, code), text, split,
-                 tuple(subtasks))
+            Task(
+                Suite.SEQ,
+                PaperIndex(Suite.SEQ, paper),
+                CodeId(Suite.SEQ, code),
+                text,
+                split,
+                tuple(subtasks),
+            )
         )
     return tuple(tasks)
 

@@ -1,0 +1,63 @@
+"""The CLI as a user meets it: JSON schema of `comani tasks`, one-line errors, --version."""
+
+import json
+
+import pytest
+
+from cli.main import main
+from comani import __version__
+
+SUBTASK_KEYS = {"action", "modifier", "patient", "target"}
+
+
+def run(capsys, *argv):
+    code = main(list(argv))
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+@pytest.mark.parametrize(("suite", "count"), [("mod", 18), ("act", 10), ("seq", 6)])
+def test_tasks_json_schema(capsys, suite, count):
+    code, out, _ = run(capsys, "tasks", "--suite", suite, "--json")
+    assert code == 0
+    rows = json.loads(out)
+    assert len(rows) == count
+    assert [r["paper_index"] for r in rows] == list(range(count))
+    for row in rows:
+        assert {"suite", "paper_index", "code_id", "instruction", "split", "subtasks"} <= set(row)
+        assert row["suite"] == suite and row["split"] in ("id", "ood")
+        assert isinstance(row["code_id"], int)
+        for sub in row["subtasks"]:
+            keys = SUBTASK_KEYS | ({"atomic_paper_index"} if suite == "seq" else set())
+            assert set(sub) == keys
+            assert sub["action"] in ("put", "sweep", "rotate")
+            assert sub["modifier"] in ("on", "right")
+            assert (sub["target"] is None) == (sub["action"] == "rotate")
+
+
+def test_tasks_json_matches_paper_rows(capsys):
+    _, out, _ = run(capsys, "tasks", "--suite", "act", "--split", "ood", "--json")
+    rows = json.loads(out)
+    assert [(r["paper_index"], r["code_id"], r["instruction"]) for r in rows] == [
+        (7, 3, "Put the cream cheese to the right of the stove."),
+        (8, 4, "Rotate the cream cheese right."),
+        (9, 6, "Sweep the bowl to the right of the plate."),
+    ]
+
+
+def test_tasks_table_lists_every_suite(capsys):
+    code, out, _ = run(capsys, "tasks")
+    assert code == 0
+    assert all(title in out for title in ("CoMani-Mod", "CoMani-Act", "CoMani-Seq"))
+
+
+def test_wrong_suite_is_one_line_naming_choices(capsys):
+    code, _, err = run(capsys, "tasks", "--suite", "foo")
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "mod" in lines[0] and "seq" in lines[0]
+
+
+def test_version(capsys):
+    code, out, _ = run(capsys, "--version")
+    assert code == 0 and __version__ in out
