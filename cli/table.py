@@ -1,0 +1,134 @@
+"""``comani table``: result tables from run directories, in the layout of the paper's tables."""
+
+from __future__ import annotations
+
+import io
+from enum import Enum
+from pathlib import Path
+
+import typer
+
+
+class ReferenceChoice(str, Enum):
+    paper = "paper"
+    paper_ablation = "paper-ablation"
+
+
+class MetricChoice(str, Enum):
+    sr = "sr"
+    acsr = "acsr"
+
+
+class Sr3Choice(str, Enum):
+    ordered_prefix = "ordered-prefix"
+    final_goals = "final-goals"
+
+
+class SuiteChoice(str, Enum):
+    mod = "mod"
+    act = "act"
+    seq = "seq"
+
+
+def table(
+    runs: list[Path] | None = typer.Argument(
+        None, help="Run directories (holding episodes.jsonl) or episodes.jsonl files."),
+    latex: bool = typer.Option(False, "--latex", help="Print LaTeX (a tabular) instead."),
+    reference: ReferenceChoice | None = typer.Option(
+        None, "--reference",
+        help="Add the paper's published rows: 'paper' (Tables II-IV) or 'paper-ablation' "
+             "(Table V, Mod)."),
+    metric: MetricChoice | None = typer.Option(
+        None, "--metric", help="Mod/Act metric (default: SR for Mod, ACSR for Act)."),
+    sr3: Sr3Choice = typer.Option(
+        Sr3Choice.ordered_prefix, "--sr3",
+        help="Seq SR_3: first 3 subtasks in order, or all goals true at the end."),
+    suite: list[SuiteChoice] | None = typer.Option(
+        None, "--suite", "-s", help="Only these suites (needed with --reference and no RUN)."),
+    out: Path | None = typer.Option(
+        None, "--out", "-o",
+        help="Write to FILE: .csv = per-task metrics, .tex or --latex = LaTeX, else text."),
+    compare: bool = typer.Option(
+        False, "--compare",
+        help="Paired exact McNemar test of each run against the first (same initial states)."),
+) -> None:
+    """Tabulate SR / ACSR / SR_k / PR per task (paper indices), with ID/OOD means."""
+    from rich.console import Console
+
+    from comani import metrics, tables
+
+    try:
+        episodes = metrics.load_runs(runs) if runs else None
+        result_tables = tables.build_tables(
+            episodes, [s.value for s in suite] if suite else None,
+            metric=metric.value if metric else None,
+            reference=reference.value if reference else None,
+            sr3=sr3.value.replace("-", "_"),
+        )
+    except (metrics.RecordError, FileNotFoundError, ValueError) as exc:
+        typer.secho(f"error: {exc}", fg="red", err=True)
+        raise typer.Exit(2) from None
+
+    chosen_metric = metric.value if metric else None
+    if out is not None and out.suffix == ".csv":
+        if episodes is None:
+            typer.secho("error: --out FILE.csv writes per-task metrics; give at least one RUN",
+                        fg="red", err=True)
+            raise typer.Exit(2)
+        metrics.task_metrics(episodes).to_csv(out, index=False)
+        typer.echo(f"wrote per-task metrics (paper_index and code_id) to {out}")
+    elif latex or (out is not None and out.suffix == ".tex"):
+        text = "\n".join(tables.to_latex(t) for t in result_tables)
+        if out is None:
+            typer.echo(text, nl=False)
+        else:
+            out.write_text(text, encoding="utf-8")
+            typer.echo(f"wrote LaTeX to {out}")
+    elif out is not None:
+        recorder = Console(record=True, width=240, file=io.StringIO())
+        _print_terminal(recorder, result_tables, episodes, chosen_metric)
+        out.write_text(recorder.export_text(), encoding="utf-8")
+        typer.echo(f"wrote table to {out}")
+    else:
+        _print_terminal(Console(), result_tables, episodes, chosen_metric)
+    if compare:
+        _print_comparisons(Console(), episodes, chosen_metric)
+
+
+def _print_terminal(console, result_tables, episodes, metric: str | None) -> None:
+    from comani import tables
+
+    for result in result_tables:
+        for rich_table in tables.to_rich(result, width=console.width):
+            console.print(rich_table)
+        for note in result.notes:
+            console.print(f"[dim]{note}[/dim]")
+        if episodes is not None and (episodes["suite"] == result.suite.value).any():
+            console.print(tables.intervals_table(episodes, result.suite, metric))
+
+
+def _print_comparisons(console, episodes, metric: str | None) -> None:
+    from comani import metrics
+    from comani.tasks import Suite
+
+    if episodes is None or episodes["run"].nunique() < 2:
+        typer.secho("error: --compare needs at least two runs", fg="red", err=True)
+        raise typer.Exit(2)
+    for suite_name, part in episodes.groupby("suite", sort=False):
+        runs = list(part["run"].unique())
+        wanted = metric or {Suite.MOD.value: "sr", Suite.ACT.value: "acsr"}.get(
+            suite_name, "sr_2_ordered_prefix")
+        for other in runs[1:]:
+            try:
+                result = metrics.paired_comparison(part[part["run"] == runs[0]],
+                                                   part[part["run"] == other], wanted)
+            except ValueError as exc:
+                console.print(f"[yellow]{suite_name}: {exc}[/yellow]")
+                continue
+            unmatched = result.unmatched_a + result.unmatched_b
+            extra = f" ({unmatched} unpaired episodes ignored)" if unmatched else ""
+            console.print(f"{Suite(suite_name).title}: {result.summary()}{extra}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("table")(table)

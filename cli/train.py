@@ -1,0 +1,34 @@
+"""``comani train``: train a registered policy on a CoMani dataset."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+
+def train(
+    policy: str = typer.Option(..., "--policy", "-p", help="graphpoint, dp3, point_policy, act, "
+                               "diffusion_policy, or module:function"),
+    data: list[Path] = typer.Option(..., "--data", "-d", help="Dataset HDF5 file(s) from "
+                                    "`comani generate`.", exists=True, dir_okay=False),
+    config: str = typer.Option("small", "--config", "-c", help="tiny (tests), small (2-core CPU, "
+                               "about an hour) or paper (GPU: batch 64, 30k steps)."),
+    steps: int | None = typer.Option(None, "--steps", help="Override the config's step count."),
+    out: Path = typer.Option(Path("runs/train"), "--out", "-o", help="Checkpoint directory."),
+    variant: str | None = typer.Option(None, "--variant", help="Ablation variant (GraphPoint)."),
+    resume: bool = typer.Option(True, "--resume/--no-resume", help="Continue from the latest "
+                                "checkpoint in --out."),
+) -> None:
+    """Train a policy; checkpoints carry their config and the dataset hash, and training resumes."""
+    from policies.registry import get_trainer
+
+    trainer = get_trainer(policy)
+    checkpoint = trainer(
+        data=list(data), config=config, steps=steps, out_dir=out, resume=resume, variant=variant
+    )
+    typer.echo(f"checkpoint: {checkpoint}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("train")(train)

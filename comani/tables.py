@@ -1,0 +1,438 @@
+"""Result tables in the layout of the paper's Tables II-V, for the terminal (rich) and LaTeX.
+
+A :class:`ResultTable` is built once from episodes (and, optionally, the paper's published rows)
+and then rendered; both renderers read the same cells, so the terminal and the LaTeX never
+disagree. Task columns are always in paper order (Table I), grouped ID | OOD, whatever order
+the records arrived in, because columns come from the registry, not from the records.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+
+import pandas as pd
+
+from comani import metrics
+from comani.tasks import Split, Suite, suite_tasks
+
+MISSING = "–"
+PARTIAL_MARK = "*"
+PAPER_MARK = "(paper)"
+
+#: Default metric per suite, as the paper reports them.
+DEFAULT_METRIC = {Suite.MOD: "sr", Suite.ACT: "acsr", Suite.SEQ: "sr_2_ordered_prefix"}
+#: ``--reference`` choice -> paper table per suite.
+REFERENCE_TABLES = {
+    "paper": {Suite.MOD: "II", Suite.ACT: "III", Suite.SEQ: "IV"},
+    "paper-ablation": {Suite.MOD: "V"},
+}
+#: The metric each paper table reports.
+_PAPER_METRICS = {"II": {"sr"}, "III": {"acsr"}, "V": {"sr"},
+                  "IV": {"sr_2_ordered_prefix", "sr_3_ordered_prefix", "sr_3_final_goals", "pr"}}
+SR3_DEFINITIONS = {"ordered_prefix": "sr_3_ordered_prefix", "final_goals": "sr_3_final_goals"}
+
+_METRIC_NAMES = {"sr": "SR", "acsr": "ACSR", "sr_2_ordered_prefix": "SR₂",
+                 "sr_3_ordered_prefix": "SR₃", "sr_3_final_goals": "SR₃", "pr": "PR"}
+_AGGREGATE_NAMES = {"mean_id": "ID", "mean_ood": "OOD", "all": "All", "ood_0": "0 OOD",
+                    "ood_1": "1 OOD", "ood_2": "2 OOD"}
+#: Paper method names that need typesetting: plain text, LaTeX.
+_METHOD_DISPLAY = {"pi0.5": ("π0.5", r"$\pi_{0.5}$")}
+_LATEX_SPECIAL = {"SR₂": r"SR$_2$", "SR₃": r"SR$_3$", MISSING: "--"}
+_LATEX_ESCAPES = {"\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#",
+                  "_": r"\_", "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}",
+                  "^": r"\textasciicircum{}"}
+
+
+@dataclass(frozen=True)
+class Column:
+    """A data column: its header levels (top to bottom) and where its value comes from."""
+
+    headers: tuple[str, ...]
+    metric: str
+    paper_index: int | None = None  # a task column
+    aggregate: str | None = None  # a mean column
+    ood: bool = False
+
+
+@dataclass(frozen=True)
+class Cell:
+    value: float | None  # percent
+    partial: bool = False  # a mean over fewer tasks than the group has
+
+    def text(self) -> str:
+        if self.value is None or math.isnan(self.value):
+            return MISSING
+        return f"{self.value:.1f}" + (PARTIAL_MARK if self.partial else "")
+
+    @property
+    def rounded(self) -> float | None:
+        if self.value is None or math.isnan(self.value):
+            return None
+        return round(self.value, 1)
+
+
+@dataclass(frozen=True)
+class Row:
+    label: str
+    latex_label: str
+    switch: str
+    cells: tuple[Cell, ...]
+    paper: bool = False
+
+
+@dataclass
+class ResultTable:
+    title: str
+    suite: Suite
+    columns: tuple[Column, ...]
+    rows: list[Row]
+    switch_column: bool = False
+    notes: list[str] = field(default_factory=list)
+
+    def best(self) -> set[tuple[int, int]]:
+        """(row, column) positions holding a column's best value (ties share the bold).
+
+        Nothing is bold in a column with fewer than two values or a best of zero, as in the paper.
+        """
+        marked = set()
+        for j in range(len(self.columns)):
+            values = [(i, row.cells[j].rounded) for i, row in enumerate(self.rows)]
+            present = [(i, v) for i, v in values if v is not None]
+            if len(present) < 2:
+                continue
+            top = max(v for _, v in present)
+            if top > 0:
+                marked.update((i, j) for i, v in present if v == top)
+        return marked
+
+
+# --------------------------------------------------------------------------------------------
+# Building
+# --------------------------------------------------------------------------------------------
+
+
+def _atomic_columns(suite: Suite, metric: str) -> tuple[Column, ...]:
+    columns = [Column(("Mean", _AGGREGATE_NAMES[a]), metric, aggregate=a, ood=a == "mean_ood")
+               for a in metrics.ATOMIC_AGGREGATES]
+    for split in Split:
+        columns += [Column((split.value.upper(), str(t.paper_index.value)), metric,
+                           paper_index=t.paper_index.value, ood=split is Split.OOD)
+                    for t in suite_tasks(suite, split)]
+    return tuple(columns)
+
+
+def _seq_columns(seq_metrics: Sequence[str]) -> tuple[Column, ...]:
+    """Table IV: means over All / 0 / 1 / 2 OOD, then the three fixed-order pairs of sequences."""
+    columns = [Column(("Mean", _AGGREGATE_NAMES[a], _METRIC_NAMES[m]), m, aggregate=a,
+                      ood=a in ("ood_1", "ood_2"))
+               for a in metrics.SEQ_AGGREGATES for m in seq_metrics]
+    tasks = suite_tasks(Suite.SEQ)
+    for start in range(0, len(tasks), 2):  # the paper's pairs: sequences 0/1, 2/3, 4/5
+        pair = tasks[start:start + 2]
+        group = "ID/OOD " + ", ".join(dict.fromkeys(t.id_ood for t in pair))
+        columns += [Column((group, str(t.paper_index.value), _METRIC_NAMES[m]), m,
+                           paper_index=t.paper_index.value, ood=t.ood_count > 0)
+                    for t in pair for m in seq_metrics]
+    return tuple(columns)
+
+
+def _cell_key(column: Column) -> int | str:
+    """A column's cell address: the task's paper index, or the aggregate's name."""
+    return column.paper_index if column.paper_index is not None else str(column.aggregate)
+
+
+def _our_rows(episodes: pd.DataFrame, columns: Sequence[Column],
+              with_switch_in_label: bool) -> list[Row]:
+    task_table = metrics.task_metrics(episodes)
+    values: dict[tuple[str, str, int | str], tuple[float, bool]] = {}
+    for metric in {c.metric for c in columns}:
+        for run, index, value in zip(task_table["run"], task_table["paper_index"],
+                                     task_table[metric], strict=True):
+            values[(run, metric, int(index))] = (100 * value, False)
+        means = metrics.aggregate_means(task_table, metric)
+        for run, aggregate, value, present, expected in means[
+                ["run", "aggregate", "value", "tasks", "expected"]].itertuples(index=False):
+            values[(run, metric, aggregate)] = (100 * value, present < expected)
+    rows = []
+    for run, part in episodes.groupby("run", sort=False):
+        first = part.iloc[0]
+        label = str(run)
+        if not with_switch_in_label:  # the switch has its own column
+            full = metrics.run_label(first["policy"], first["variant"], first["switch"])
+            base = metrics.run_label(first["policy"], first["variant"], "")
+            label = base + label.removeprefix(full)
+        cells = tuple(Cell(*values.get((run, c.metric, _cell_key(c)), (None, False)))
+                      for c in columns)
+        rows.append(Row(label, latex_escape(label), str(first["switch"]).upper(), cells))
+    return rows
+
+
+def _paper_rows(table: str, columns: Sequence[Column], with_switch_in_label: bool) -> list[Row]:
+    """The paper's published rows, cell by cell for the same columns as ours."""
+    reference = metrics.load_reference(table)
+    rows = []
+    for (method, variant, switch), part in reference.groupby(["method", "variant", "switch"],
+                                                            sort=False):
+        plain, latex = _METHOD_DISPLAY.get(method, (method, latex_escape(method)))
+        if variant:
+            plain, latex = f"{plain} {variant}", f"{latex} {latex_escape(variant)}"
+        if with_switch_in_label and switch:
+            plain, latex = f"{plain} {switch.upper()}", f"{latex} {switch.upper()}"
+        published = {
+            (metric, int(index) if pd.notna(index) else aggregate): value
+            for metric, index, aggregate, value in zip(
+                part["metric"], part["paper_index"], part["aggregate"], part["value"], strict=True)
+        }
+        cells = [Cell(published.get((c.metric, _cell_key(c)))) for c in columns]
+        rows.append(Row(f"{plain} {PAPER_MARK}", rf"\textit{{{latex} {PAPER_MARK}}}",
+                        switch.upper(), tuple(cells), paper=True))
+    return rows
+
+
+def build_table(
+    episodes: pd.DataFrame | None,
+    suite: Suite | str,
+    metric: str | None = None,
+    reference: str | None = None,
+    sr3: str = "ordered_prefix",
+) -> ResultTable:
+    """One suite's table: our runs (rows in the order they were given), then the paper's rows.
+
+    ``metric`` picks SR or ACSR for Mod/Act; Seq always shows SR_2, SR_3 and PR, with SR_3 under
+    the ``sr3`` definition (``ordered_prefix`` or ``final_goals``).
+    """
+    suite = Suite.parse(suite)
+    if episodes is not None:
+        episodes = episodes[episodes["suite"] == suite.value]
+    notes: list[str] = []
+    if suite is Suite.SEQ:
+        if sr3 not in SR3_DEFINITIONS:
+            raise ValueError(f"unknown SR_3 definition {sr3!r}; choose one of: "
+                             f"{', '.join(SR3_DEFINITIONS)}")
+        seq_metrics = ("sr_2_ordered_prefix", SR3_DEFINITIONS[sr3], "pr")
+        columns = _seq_columns(seq_metrics)
+        title = f"{suite.title} SR₂, SR₃ ({sr3.replace('_', ' ')}) and PR (%)"
+        notes.append(
+            "SR₂/SR₃: first 2/3 subtasks completed in order; PR: mean fraction of the ordered "
+            "prefix. " + ("SR₃ here is the ordered prefix." if sr3 == "ordered_prefix" else
+                          "SR₃ here is the final-goal conjunction (all goals true at the end).")
+        )
+    else:
+        metric = metric or DEFAULT_METRIC[suite]
+        if metric not in ("sr", "acsr"):
+            raise ValueError(f"{suite.title} tables show sr or acsr, not {metric!r}")
+        columns = _atomic_columns(suite, metric)
+        title = f"{suite.title} {_METRIC_NAMES[metric]} (%)"
+    switch_column = suite is Suite.SEQ
+    rows = [] if episodes is None or episodes.empty else _our_rows(episodes, columns,
+                                                                  not switch_column)
+    if reference is not None:
+        rows += _reference_rows(reference, suite, columns, notes, sr3, switch_column)
+    if episodes is not None and not episodes.empty and suite is Suite.SEQ:
+        differing = metrics.prefix_disagreements(episodes)
+        if len(differing):
+            notes.append(f"{len(differing)} episode(s) whose runner-recorded ordered_prefix "
+                         "differs from their completed steps (a later goal first held between "
+                         "two earlier completions); SR_k and PR here use the completed steps.")
+    if any(cell.partial for row in rows for cell in row.cells):
+        notes.append(f"{PARTIAL_MARK} mean over the tasks present only (some tasks not run)")
+    notes.append("Means weight every task equally; task numbers are paper indices (Table I).")
+    return ResultTable(title, suite, columns, rows, switch_column, notes)
+
+
+def _reference_rows(reference: str, suite: Suite, columns: Sequence[Column], notes: list[str],
+                    sr3: str, switch_column: bool) -> list[Row]:
+    if reference not in REFERENCE_TABLES:
+        raise ValueError(f"unknown reference {reference!r}; choose one of: "
+                         f"{', '.join(REFERENCE_TABLES)}")
+    table = REFERENCE_TABLES[reference].get(suite)
+    if table is None:
+        raise ValueError(f"--reference {reference} has no {suite.title} table; the paper's "
+                         "ablations (Table V) are on CoMani-Mod only")
+    wanted = {c.metric for c in columns}
+    if not wanted & _PAPER_METRICS[table]:
+        shown = ", ".join(sorted(_PAPER_METRICS[table]))
+        notes.append(f"The paper's Table {table} reports {shown} only; no paper rows for this "
+                     "metric.")
+        return []
+    notes.append(f"Rows marked {PAPER_MARK} are the paper's published numbers (Table {table}), "
+                 "not runs of this toolkit.")
+    if suite is Suite.SEQ:
+        notes.append(
+            "Paper SR₃ " + ("under ordered prefix: the GraphPoint cells come from the LaTeX "
+                            "comment under Table IV (ES 63/120, SS 53/120)." if sr3 ==
+                            "ordered_prefix" else "as printed: the GraphPoint rows are the "
+                            "final-goal conjunction, the baselines coincide under both.")
+        )
+    return _paper_rows(table, columns, not switch_column)
+
+
+def build_tables(episodes: pd.DataFrame | None, suites: Iterable[Suite | str] | None = None,
+                 **options: str | None) -> list[ResultTable]:
+    """One table per suite present in ``episodes`` (or the given ``suites``), in suite order."""
+    present = set() if episodes is None else set(episodes["suite"])
+    chosen = [Suite.parse(s) for s in suites] if suites else [s for s in Suite
+                                                                if s.value in present]
+    if not chosen:
+        raise ValueError("nothing to tabulate: give runs, or --suite with --reference")
+    return [build_table(episodes, s, **options) for s in chosen]
+
+
+# --------------------------------------------------------------------------------------------
+# Rendering
+# --------------------------------------------------------------------------------------------
+
+
+def latex_escape(text: str) -> str:
+    """Escape LaTeX's special characters in plain text (labels, headers)."""
+    return "".join(_LATEX_ESCAPES.get(ch, ch) for ch in text)
+
+
+def _ascii(text: str) -> str:
+    """LaTeX comments in plain ASCII, so any engine and encoding reads the file."""
+    return text.translate(str.maketrans({"₂": "_2", "₃": "_3", "–": "-", "π": "pi"}))
+
+
+def _latex_text(text: str) -> str:
+    return _LATEX_SPECIAL.get(text, latex_escape(text))
+
+
+def _spans(columns: Sequence[Column], level: int) -> list[tuple[str, int, int]]:
+    """Runs of consecutive columns sharing headers down to ``level``: (text, start, stop)."""
+    spans: list[tuple[str, int, int]] = []
+    for j, column in enumerate(columns):
+        if spans and columns[spans[-1][1]].headers[:level + 1] == column.headers[:level + 1]:
+            text, start, _ = spans[-1]
+            spans[-1] = (text, start, j + 1)
+        else:
+            spans.append((column.headers[level], j, j + 1))
+    return spans
+
+
+def _rule_after(columns: Sequence[Column]) -> set[int]:
+    """Column indices followed by a vertical rule: ends of every non-leaf header group."""
+    depth = len(columns[0].headers)
+    ends = {stop - 1 for level in range(depth - 1) for _, _, stop in _spans(columns, level)}
+    return ends - {len(columns) - 1}
+
+
+def to_latex(table: ResultTable) -> str:
+    """A ``tabular`` that compiles with plain LaTeX (no packages), bold best per column."""
+    columns = table.columns
+    lead = 2 if table.switch_column else 1
+    rules = _rule_after(columns)
+    spec = "l|" + ("c|" if table.switch_column else "")
+    spec += "".join("c" + ("|" if j in rules else "") for j in range(len(columns)))
+    first_data, last_data = lead + 1, lead + len(columns)
+    lines = [f"% {_ascii(table.title)} -- generated by `comani table`"]
+    lines += [f"% {_ascii(note)}" for note in table.notes]
+    lines += [rf"\begin{{tabular}}{{{spec}}}", r"\hline"]
+    depth = len(columns[0].headers)
+    for level in range(depth):
+        head = ["Method", "Switch"][:lead] if level == 0 else [""] * lead
+        for text, start, stop in _spans(columns, level):
+            width = stop - start
+            align = "c|" if stop - 1 in rules else "c"
+            cell = _latex_text(text)
+            head.append(cell if width == 1 and level == depth - 1 and align == "c"
+                        else rf"\multicolumn{{{width}}}{{{align}}}{{{cell}}}")
+        lines.append(" & ".join(head) + r" \\")
+        lines.append(rf"\cline{{{first_data}-{last_data}}}" if level < depth - 1 else r"\hline")
+    best = table.best()
+    previous_paper = False
+    for i, row in enumerate(table.rows):
+        if row.paper and not previous_paper and i > 0:
+            lines.append(r"\hline")
+        previous_paper = row.paper
+        cells = [row.latex_label] + ([row.switch] if table.switch_column else [])
+        for j, cell in enumerate(row.cells):
+            text = _latex_text(cell.text()).replace(PARTIAL_MARK, r"$^{*}$")
+            cells.append(rf"\textbf{{{text}}}" if (i, j) in best else text)
+        lines.append(" & ".join(cells) + r" \\")
+    lines += [r"\hline", r"\end{tabular}"]
+    return "\n".join(lines) + "\n"
+
+
+def latex_document(tables: Sequence[ResultTable]) -> str:
+    """A minimal standalone document around the tables (to check that they compile)."""
+    body = "\n\\bigskip\n\n".join(to_latex(t) for t in tables)
+    return ("\\documentclass{article}\n\\begin{document}\n\\tiny\n" + body
+            + "\\end{document}\n")
+
+
+_CELL_WIDTH = 6  # "100.0*" plus one space of padding
+
+
+def _column_chunks(table: ResultTable, width: int | None) -> list[list[int]]:
+    """Column indices per terminal table: whole top-level groups, as many as fit in ``width``."""
+    groups = [list(range(start, stop)) for _, start, stop in _spans(table.columns, 0)]
+    if width is None:
+        return [[j for g in groups for j in g]]
+    lead = max([len(r.label) for r in table.rows] + [len("Method")]) + 4  # + edges
+    lead += 7 if table.switch_column else 0
+    chunks: list[list[int]] = []
+    for group in groups:
+        if chunks and lead + _CELL_WIDTH * (len(chunks[-1]) + len(group)) <= width:
+            chunks[-1].extend(group)
+        else:
+            chunks.append(list(group))
+    return chunks
+
+
+def to_rich(table: ResultTable, width: int | None = None) -> list:
+    """Rich tables for the terminal, split at group boundaries (Mean | ID | OOD, ...) so that
+    each fits in ``width`` characters instead of rich dropping or squeezing columns."""
+    from rich import box
+    from rich.table import Table
+
+    best = table.best()
+    parts = _column_chunks(table, width)
+    out = []
+    for n, indices in enumerate(parts):
+        title = table.title if n == 0 else None
+        rich_table = Table(title=title, title_justify="left", box=box.SIMPLE_HEAD,
+                           pad_edge=False, padding=(0, 0, 0, 1))
+        rich_table.add_column("Method", no_wrap=True)
+        if table.switch_column:
+            rich_table.add_column("Switch")
+        shown = [table.columns[j] for j in indices]
+        for k, column in enumerate(shown):
+            levels = [h if k == 0 or shown[k - 1].headers[:lvl + 1] != column.headers[:lvl + 1]
+                      else "" for lvl, h in enumerate(column.headers)]
+            rich_table.add_column("\n".join(levels), justify="right", min_width=5,
+                                  overflow="fold",
+                                  header_style="bold yellow" if column.ood else "bold")
+        previous_paper = False
+        for i, row in enumerate(table.rows):
+            if row.paper and not previous_paper and i > 0:
+                rich_table.add_section()
+            previous_paper = row.paper
+            cells = [row.label] + ([row.switch] if table.switch_column else [])
+            for j in indices:
+                text = row.cells[j].text()
+                cells.append(f"[bold]{text}[/bold]" if (i, j) in best else text)
+            rich_table.add_row(*cells, style="dim italic" if row.paper else None)
+        out.append(rich_table)
+    return out
+
+
+def intervals_table(episodes: pd.DataFrame, suite: Suite | str, metric: str | None = None):
+    """Pooled successes/episodes per group with Wilson 95% intervals, for the terminal."""
+    from rich.table import Table
+
+    suite = Suite.parse(suite)
+    part = episodes[episodes["suite"] == suite.value]
+    wanted = (["sr_2_ordered_prefix", "sr_3_ordered_prefix", "sr_3_final_goals"]
+              if suite is Suite.SEQ else [metric or DEFAULT_METRIC[suite]])
+    table = Table(title=f"{suite.title}: pooled rates with Wilson 95% intervals",
+                  title_justify="left")
+    for name in ("run", "metric", "group", "successes", "rate", "95% CI"):
+        table.add_column(name, justify="left" if name in ("run", "metric", "group") else "right")
+    for m in wanted:
+        for _, r in metrics.pooled_rates(part, m).iterrows():
+            table.add_row(str(r["run"]), m, _AGGREGATE_NAMES[r["aggregate"]],
+                          f"{r['successes']}/{r['episodes']}", f"{100 * r['rate']:.1f}",
+                          f"[{100 * r['low']:.1f}, {100 * r['high']:.1f}]")
+    return table
