@@ -1,0 +1,227 @@
+"""``comani bench``: what an evaluation costs, and where the time goes.
+
+Three measurements in one run, on the same scene:
+
+* **env steps/s** and their cost relative to raw physics: one ``env.step`` (a 20 Hz control step)
+  against ``n_substeps`` (25) bare ``mujoco.mj_step`` calls from the same saved state, so the
+  ratio is the price of the controller, the world state and the observations (the method of
+  ``bench_sim.py``, whose ``best_of`` this reuses);
+* **policy latency** per ``infer`` call (median and 95th percentile);
+* **episodes/min** of the real evaluation runner (``comani evaluate``'s code path, one worker),
+  plus the set-up time (scene build, policy load) that a run pays once per worker.
+
+Results go to ``benchmarks/results/bench_eval-<suite>-<policy>-<time>.json`` with the machine's
+CPU count, so numbers from different machines are not compared by accident.
+
+    python benchmarks/bench_eval.py --suite mod --policy scripted     # or: comani bench
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import re
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+for _path in (REPO, REPO / "benchmarks"):  # run as a script from anywhere; bench_sim beside us
+    if str(_path) not in sys.path:
+        sys.path.insert(0, str(_path))
+
+from comani import __version__  # noqa: E402
+from comani.protocol import PROPRIO_KEYS  # noqa: E402
+from comani.tasks import parse_task_list  # noqa: E402
+
+
+def hold_action(obs: dict[str, Any]) -> np.ndarray:
+    """Absolute action that keeps the TCP where it is with the gripper open (a cheap no-op)."""
+    from comani.sim.rotations import quat_to_rotvec
+
+    return np.concatenate([np.asarray(obs["eef_pos"], float),
+                           quat_to_rotvec(np.asarray(obs["eef_quat"], float)), [-1.0]])
+
+
+def time_env_steps(env: Any, obs: dict[str, Any], steps: int, rounds: int = 3
+                   ) -> dict[str, float | None]:
+    """Seconds per env.step and per bare mj_step, from the same saved state.
+
+    Same method as ``bench_sim.py`` (its ``best_of``; rounds interleaved so a load change hits
+    both alike; the best round of each), so the two benchmarks' ratios agree.
+    """
+    from bench_sim import best_of
+
+    action = hold_action(obs)
+    saved = env.get_state() if hasattr(env, "get_state") else None
+
+    def control() -> None:
+        if saved is not None:
+            env.set_state(saved)
+        for _ in range(steps):
+            env.step(action)
+
+    model, data = getattr(env, "model", None), getattr(env, "data", None)
+    if model is None or data is None:  # the fake env has no physics
+        per_env_step = best_of(rounds, control) / steps
+        return {"env_step_ms": 1e3 * per_env_step, "env_steps_per_s": 1.0 / per_env_step,
+                "mj_step_us": None, "substeps": None, "env_step_over_physics": None}
+    import mujoco
+
+    substeps = int(env.n_substeps)
+
+    def physics() -> None:
+        env.set_state(saved)
+        for _ in range(steps * substeps):
+            mujoco.mj_step(model, data)
+
+    raw, lean = [], []
+    for _ in range(rounds):
+        raw.append(best_of(1, physics) / steps)
+        lean.append(best_of(1, control) / steps)
+    per_env_step, per_physics = min(lean), min(raw)
+    return {"env_step_ms": 1e3 * per_env_step, "env_steps_per_s": 1.0 / per_env_step,
+            "mj_step_us": 1e6 * per_physics / substeps, "substeps": substeps,
+            "env_step_over_physics": per_env_step / per_physics}
+
+
+def time_policy(policy: Any, obs: dict[str, Any], calls: int) -> dict[str, float]:
+    """Milliseconds per ``policy.infer`` (after one warm-up call, which may compile or load)."""
+    policy.infer(obs)
+    times = []
+    for _ in range(calls):
+        start = time.perf_counter()
+        policy.infer(obs)
+        times.append(1e3 * (time.perf_counter() - start))
+    return {"policy_ms_median": statistics.median(times),
+            "policy_ms_p95": float(np.percentile(times, 95)), "policy_calls": calls}
+
+
+def time_episodes(suite: str, policy: str, checkpoint: str | None, variant: str | None,
+                  episodes: int, max_steps: int | None, fake: bool) -> dict[str, float]:
+    """Episodes/min through the evaluation runner itself (records, checkers and all)."""
+    from comani.evaluation import fakes
+    from comani.evaluation.records import EPISODES_FILE, read_episodes
+    from comani.evaluation.runner import evaluate
+
+    with tempfile.TemporaryDirectory(prefix="comani-bench-") as out_dir:
+        start = time.perf_counter()
+        evaluate(policy, suite, tasks="0", trials=episodes, out_dir=out_dir,
+                 checkpoint=checkpoint, variant=variant, max_steps=max_steps, progress=False,
+                 env_factory=fakes.make_env if fake else None,
+                 episode_fn=fakes.run_episode if fake else None)
+        total = time.perf_counter() - start
+        records = read_episodes(Path(out_dir) / EPISODES_FILE)
+    in_episodes = sum(r["wall_time"] for r in records)
+    steps = sum(int(r["result"].get("steps") or 0) for r in records)
+    return {"episodes": len(records), "episodes_per_min": 60.0 * len(records) / in_episodes,
+            "episode_steps_per_s": steps / in_episodes, "mean_episode_steps": steps / len(records),
+            "setup_s": total - in_episodes,
+            "success_rate": sum(bool(r["result"]["success"]) for r in records) / len(records)}
+
+
+def run_bench(suite: str = "mod", policy: str = "scripted", checkpoint: str | None = None,
+              variant: str | None = None, episodes: int = 2, steps: int = 200, calls: int = 50,
+              max_steps: int | None = None, fake: bool = False) -> dict[str, Any]:
+    """All three measurements; returns the JSON-able result."""
+    from policies.registry import make_policy
+
+    if fake:
+        from comani.evaluation.fakes import make_env
+    else:
+        from comani.sim import make_env
+
+    task = parse_task_list("0", suite)[0]
+    built = time.perf_counter()
+    the_policy = make_policy(policy, checkpoint=checkpoint, variant=variant)
+    env = make_env(suite, control=getattr(the_policy, "control", "absolute"))
+    setup_s = time.perf_counter() - built
+    try:
+        env.set_observation_keys(PROPRIO_KEYS | frozenset(getattr(the_policy, "observation_keys",
+                                                                  ())))
+        obs = env.reset(task, 0)
+        the_policy.reset(task.subtasks[0].instruction, task.subtasks[0])
+        latency = time_policy(the_policy, obs, calls)
+        obs = env.reset(task, 0)
+        stepping = time_env_steps(env, obs, steps)
+    finally:
+        env.close()
+    running = time_episodes(suite, policy, checkpoint, variant, episodes, max_steps, fake)
+    return {
+        "benchmark": "bench_eval",
+        "comani_version": __version__,
+        "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "machine": {"cpus": os.cpu_count(), "load_average_1min": os.getloadavg()[0],
+                    "platform": platform.platform(),
+                    "python": platform.python_version()},
+        "suite": suite, "policy": policy, "checkpoint": checkpoint, "variant": variant,
+        "fake_env": fake,
+        "task": {"paper_index": task.paper_index.value, "code_id": task.code_id.value},
+        "env_and_policy_setup_s": setup_s,
+        **stepping, **latency, **running,
+    }
+
+
+def write_result(result: dict[str, Any], out_dir: Path = REPO / "benchmarks" / "results") -> Path:
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    policy = re.sub(r"[^A-Za-z0-9_.-]+", "_", result["policy"])
+    stamp = result["time"].replace(":", "").replace("-", "")
+    path = out_dir / f"bench_eval-{result['suite']}-{policy}-{stamp}.json"
+    path.write_text(json.dumps(result, indent=2) + "\n")
+    return path
+
+
+ROWS = (
+    ("env.step", "env_step_ms", "{:.2f} ms"),
+    ("env steps/s", "env_steps_per_s", "{:.0f}"),
+    ("mj_step", "mj_step_us", "{:.1f} µs"),
+    ("env.step / (substeps x mj_step)", "env_step_over_physics", "{:.2f}x"),
+    ("policy.infer (median)", "policy_ms_median", "{:.2f} ms"),
+    ("policy.infer (p95)", "policy_ms_p95", "{:.2f} ms"),
+    ("episodes/min (1 worker)", "episodes_per_min", "{:.2f}"),
+    ("steps/s inside episodes", "episode_steps_per_s", "{:.0f}"),
+    ("set-up per worker", "setup_s", "{:.1f} s"),
+)
+
+
+def print_table(result: dict[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    title = (f"comani bench: {result['suite']} task {result['task']['paper_index']}, "
+             f"policy {result['policy']}{' (fake env)' if result['fake_env'] else ''}, "
+             f"{result['machine']['cpus']} CPUs")
+    table = Table(title=title, title_justify="left")
+    table.add_column("measure")
+    table.add_column("value", justify="right")
+    for label, key, fmt in ROWS:
+        value = result.get(key)
+        table.add_row(label, "n/a" if value is None else fmt.format(value))
+    Console().print(table)
+
+
+if __name__ == "__main__":
+    import argparse
+
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--suite", default="mod")
+    parser.add_argument("--policy", default="scripted")
+    parser.add_argument("--checkpoint")
+    parser.add_argument("--variant")
+    parser.add_argument("--episodes", type=int, default=2)
+    parser.add_argument("--steps", type=int, default=200)
+    parser.add_argument("--calls", type=int, default=50)
+    parser.add_argument("--max-steps", type=int)
+    parser.add_argument("--fake", action="store_true")
+    args = parser.parse_args()
+    bench_result = run_bench(args.suite, args.policy, args.checkpoint, args.variant,
+                             args.episodes, args.steps, args.calls, args.max_steps, args.fake)
+    print_table(bench_result)
+    print(f"wrote {write_result(bench_result)}")

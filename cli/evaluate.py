@@ -1,0 +1,215 @@
+"""``comani evaluate``, ``comani replay``, ``comani bench`` and ``comani serve``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import typer
+
+POLICY_HELP = ("scripted, graphpoint, dp3, point_policy, act, diffusion_policy, remote, or an "
+               "import path such as my_pkg.my_module:make_policy")
+
+
+def parse_policy_args(pairs: list[str]) -> dict[str, Any]:
+    """``["url=ws://h:8000", "temperature=0.5"]`` -> kwargs (values read as JSON when they can)."""
+    kwargs: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"--policy-arg needs KEY=VALUE, got {pair!r}")
+        try:
+            kwargs[key.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            kwargs[key.strip()] = value
+    return kwargs
+
+
+def evaluate(
+    policy: str = typer.Option(..., "--policy", "-p", help=POLICY_HELP),
+    suite: str = typer.Option(..., "--suite", "-s", help="mod, act or seq."),
+    tasks: str | None = typer.Option(None, "--tasks", "-t", help="Paper indices (Table I): "
+                                     "'0,2,5-7', 'id', 'ood', or 'code:3' for a code ID. "
+                                     "Default: all."),
+    trials: int | None = typer.Option(None, "--trials", "-n", help="Trials per task (trial k "
+                                      "starts from matched initial state k). Default: the "
+                                      "paper's 30 per atomic task, 20 per sequence."),
+    switch: str = typer.Option("es", "--switch", help="Subtask switching: es (environment) or "
+                               "ss (the policy's predicted progress)."),
+    workers: int = typer.Option(1, "--workers", "-w", help="Parallel workers (one env each)."),
+    backend: str = typer.Option("local", "--backend", help="local (worker processes) or ray."),
+    ray_address: str | None = typer.Option(None, "--ray-address", help="Ray cluster address "
+                                           "(default: start a local Ray)."),
+    out: Path | None = typer.Option(None, "--out", "-o", help="Run directory (default "
+                                    "runs/<policy>-<suite>). Rerunning resumes it."),
+    checkpoint: str | None = typer.Option(None, "--checkpoint", "-c", help="Policy weights."),
+    variant: str | None = typer.Option(None, "--variant", help="Policy variant (ablations)."),
+    record: str = typer.Option("none", "--record", help="Replays (.rrd) to keep: none, "
+                               "failures or all."),
+    seed: int = typer.Option(0, "--seed", help="Run seed; episode seeds derive from it."),
+    max_steps: int | None = typer.Option(None, "--max-steps", help="Cap on steps per episode "
+                                         "(default: the task's budget)."),
+    image_size: int = typer.Option(128, "--image-size", help="Camera resolution (pixels)."),
+    policy_arg: list[str] = typer.Option([], "--policy-arg", help="Extra KEY=VALUE for the "
+                                         "policy factory, e.g. url=ws://gpu-host:8000."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    env_factory: str | None = typer.Option(None, "--env-factory", hidden=True, help="module:"
+                                           "function building the env (tests, other sims)."),
+    episode_fn: str | None = typer.Option(None, "--episode-fn", hidden=True,
+                                          help="module:function playing one episode."),
+) -> None:
+    """Evaluate a policy on a suite under the paper's protocol; resumable, parallel."""
+    from rich.console import Console
+
+    from comani.evaluation.runner import evaluate as run
+
+    summary = run(
+        policy, suite, tasks=tasks, trials=trials, switch=switch, workers=workers,
+        backend=backend, ray_address=ray_address, out_dir=out, checkpoint=checkpoint,
+        variant=variant, record=record, seed=seed, max_steps=max_steps, image_size=image_size,
+        policy_kwargs=parse_policy_args(policy_arg), progress=progress,
+        env_factory=env_factory, episode_fn=episode_fn)
+    console = Console()
+    rate = "--" if summary.finished == 0 else f"{100 * summary.success_rate:.1f}%"
+    console.print(f"[bold]{summary.finished}/{summary.planned}[/] episodes in {summary.out_dir} "
+                  f"(ran {summary.ran}, {summary.skipped} already done); SR {rate}")
+    if summary.errors:
+        errors = ", ".join(f"{kind} x{count}" for kind, count in sorted(summary.errors.items()))
+        console.print(f"[yellow]episodes that failed with an error:[/] {errors} (reasons in "
+                      "episodes.jsonl, result.error)")
+    console.print(f"tables: comani table {summary.out_dir}")
+
+
+def replay(
+    target: Path = typer.Argument(..., help="A run directory (from `comani evaluate --record`) "
+                                  "or an .rrd file."),
+    episode: int | None = typer.Option(None, "--episode", "-e", help="Record number K (line K of "
+                                       "episodes.jsonl, from 0); omit to list the replays."),
+    export: Path | None = typer.Option(None, "--export", help="Write frames to an .mp4 video "
+                                       "or a .png contact sheet instead of opening the viewer."),
+    fps: int = typer.Option(20, "--fps", help="Video frame rate (the control rate is 20 Hz)."),
+    frames: int = typer.Option(8, "--frames", help="Frames in a .png contact sheet."),
+) -> None:
+    """Open an episode replay in the rerun viewer, or export its camera frames."""
+    from comani.replay import export_frames, open_viewer
+
+    path = target if target.suffix == ".rrd" else _replay_of(target, episode)
+    if path is None:
+        return
+    if export is not None:
+        typer.echo(f"wrote {export_frames(path, export, fps=fps, sheet_frames=frames)}")
+    else:
+        open_viewer(path)
+        typer.echo(f"opened {path} in the rerun viewer")
+
+
+def _replay_of(run_dir: Path, episode: int | None) -> Path | None:
+    """The replay file of record ``episode``; without one, print the table of replays."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from comani.evaluation.records import EPISODES_FILE, read_episodes
+    from comani.replay import ReplayError
+
+    records = read_episodes(run_dir / EPISODES_FILE)
+    if not records:
+        raise ReplayError(f"{run_dir} has no {EPISODES_FILE}; give a run directory or an .rrd")
+    with_replay = [k for k, r in enumerate(records) if r.get("replay")]
+    if episode is None:
+        table = Table(title=f"replays in {run_dir}", title_justify="left")
+        for column in ("K", "task", "code", "init", "switch", "success"):
+            table.add_column(column, no_wrap=True)
+        table.add_column("reason", overflow="fold")
+        table.add_column("file", no_wrap=True)
+        for k in with_replay:
+            r = records[k]
+            result = r["result"]
+            table.add_row(str(k), f"{r['suite']} {r['paper_index']}", f"code:{r['code_id']}",
+                          str(r["init_index"]), r["switch"], str(result.get("success")),
+                          str(result.get("error") or result.get("reason") or "")[:60],
+                          Path(r["replay"]).name)
+        Console().print(table if with_replay else
+                        "no replays: evaluate with --record failures or --record all")
+        return None
+    if not 0 <= episode < len(records):
+        raise ReplayError(f"--episode {episode} is out of range: {run_dir} has records "
+                          f"0-{len(records) - 1}")
+    if not records[episode].get("replay"):
+        choices = ", ".join(map(str, with_replay[:20])) or "none"
+        raise ReplayError(f"episode {episode} has no replay (kept replays: {choices}); "
+                          "evaluate with --record all to keep every episode")
+    return run_dir / records[episode]["replay"]
+
+
+def bench(
+    suite: str = typer.Option("mod", "--suite", "-s", help="Suite whose scene to measure."),
+    policy: str = typer.Option("scripted", "--policy", "-p", help=POLICY_HELP),
+    checkpoint: str | None = typer.Option(None, "--checkpoint", "-c"),
+    variant: str | None = typer.Option(None, "--variant"),
+    episodes: int = typer.Option(2, "--episodes", help="Episodes to time."),
+    steps: int = typer.Option(200, "--steps", help="env.step calls to time."),
+    calls: int = typer.Option(50, "--calls", help="policy.infer calls to time."),
+    max_steps: int | None = typer.Option(None, "--max-steps", help="Cap on steps per episode."),
+    out: Path = typer.Option(Path("benchmarks/results"), "--out", "-o", help="Where the JSON "
+                             "goes."),
+    fake: bool = typer.Option(False, "--fake", help="Time the pipeline on the fake env (no "
+                              "MuJoCo): a smoke test of the benchmark itself."),
+) -> None:
+    """Episodes/min, env steps/s versus raw MuJoCo, and policy latency per call."""
+    bench_eval = _load_bench_eval()
+    result = bench_eval.run_bench(suite=suite, policy=policy, checkpoint=checkpoint,
+                                  variant=variant, episodes=episodes, steps=steps, calls=calls,
+                                  max_steps=max_steps, fake=fake)
+    bench_eval.print_table(result)
+    typer.echo(f"wrote {bench_eval.write_result(result, out)}")
+
+
+def _load_bench_eval() -> Any:
+    """benchmarks/ is no package (it is not installed); load bench_eval.py from the checkout."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_eval.py"
+    if not path.exists():
+        raise FileNotFoundError(f"{path} is missing: `comani bench` runs from a source checkout")
+    spec = importlib.util.spec_from_file_location("bench_eval", path)
+    module = importlib.util.module_from_spec(spec)
+    assert spec.loader is not None
+    spec.loader.exec_module(module)
+    return module
+
+
+def serve(
+    policy: str = typer.Option(..., "--policy", "-p", help=POLICY_HELP),
+    checkpoint: str | None = typer.Option(None, "--checkpoint", "-c"),
+    variant: str | None = typer.Option(None, "--variant"),
+    host: str = typer.Option("127.0.0.1", "--host", help="Interface to listen on (0.0.0.0 to "
+                             "accept other machines)."),
+    port: int = typer.Option(8000, "--port"),
+    policy_arg: list[str] = typer.Option([], "--policy-arg", help="Extra KEY=VALUE for the "
+                                         "policy factory."),
+) -> None:
+    """Serve a CoMani policy over a websocket, for `comani evaluate --policy remote`.
+
+    Each connection (each evaluation worker) gets its own policy instance, built on connect.
+    """
+    from functools import partial
+
+    from policies.registry import make_policy
+    from policies.remote import serve_policy
+
+    factory = partial(make_policy, policy, checkpoint=checkpoint, variant=variant,
+                      **parse_policy_args(policy_arg))
+    probe = factory()  # fail now, not on the first connection, if the policy cannot be built
+    if callable(getattr(probe, "close", None)):
+        probe.close()
+    typer.echo(f"serving {policy} on ws://{host}:{port}, one policy per connection "
+               "(Ctrl-C to stop)")
+    serve_policy(factory, host=host, port=port, name=policy)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("evaluate")(evaluate)
+    app.command("replay")(replay)
+    app.command("bench")(bench)
+    app.command("serve")(serve)

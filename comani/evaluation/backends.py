@@ -1,0 +1,160 @@
+"""Where episodes run: in this process, in a local pool of worker processes, or on Ray.
+
+Every backend takes :class:`EpisodeSpec` s and yields ``(spec, outcome)`` pairs as episodes
+finish (in completion order, not plan order); the runner turns them into records. Each worker
+owns one :class:`EpisodeWorker` (one policy, one env) for its whole life.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+from collections.abc import Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from multiprocessing import util
+from typing import Any, Protocol
+
+from comani.evaluation.worker import EpisodeSpec, EpisodeWorker, EvaluationError, WorkerConfig
+
+BACKENDS = ("local", "ray")
+#: Start method of local workers: a fresh interpreter, so no MuJoCo/EGL/torch state is inherited.
+START_METHOD = "spawn"
+
+Outcome = dict[str, Any]
+
+
+class Backend(Protocol):
+    def run(self, specs: Sequence[EpisodeSpec]) -> Iterator[tuple[EpisodeSpec, Outcome]]: ...
+
+    def close(self) -> None: ...
+
+
+class InProcessBackend:
+    """``--workers 1``: no subprocess, so tracebacks and debuggers work as usual."""
+
+    def __init__(self, config: WorkerConfig) -> None:
+        self.worker = EpisodeWorker(config)
+
+    def run(self, specs: Sequence[EpisodeSpec]) -> Iterator[tuple[EpisodeSpec, Outcome]]:
+        for spec in specs:
+            yield spec, self.worker.run(spec)
+
+    def close(self) -> None:
+        self.worker.close()
+
+
+# One worker per pool process, built on that process's first episode.
+_PROCESS_WORKER: EpisodeWorker | None = None
+
+
+def _run_in_process(config: WorkerConfig, spec: EpisodeSpec) -> Outcome:
+    global _PROCESS_WORKER
+    if _PROCESS_WORKER is None:
+        _PROCESS_WORKER = EpisodeWorker(config)
+        # pool processes leave through os._exit, which skips atexit; Finalize still runs
+        util.Finalize(_PROCESS_WORKER, _PROCESS_WORKER.close, exitpriority=10)
+    return _PROCESS_WORKER.run(spec)
+
+
+class ProcessPoolBackend:
+    """``--workers N`` on one machine: N spawned processes, episodes handed out as they free up."""
+
+    def __init__(self, config: WorkerConfig, workers: int) -> None:
+        self.config = config
+        self.pool = ProcessPoolExecutor(max_workers=workers,
+                                        mp_context=multiprocessing.get_context(START_METHOD))
+
+    def run(self, specs: Sequence[EpisodeSpec]) -> Iterator[tuple[EpisodeSpec, Outcome]]:
+        futures: dict[Future[Outcome], EpisodeSpec] = {
+            self.pool.submit(_run_in_process, self.config, spec): spec for spec in specs
+        }
+        pending = set(futures)
+        while pending:
+            done, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for future in done:
+                try:
+                    outcome = future.result()
+                except BrokenProcessPool as exc:
+                    raise EvaluationError(
+                        f"a worker process died ({exc}); the finished episodes are saved: "
+                        "rerun the same command to resume") from exc
+                yield futures[future], outcome
+
+    def close(self) -> None:
+        self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+class RayBackend:
+    """``--backend ray``: one actor per worker on a Ray cluster (or a local Ray instance).
+
+    Records come back to this process; replays are written by the actors, so on a multi-node
+    cluster ``--out`` must be on a filesystem every node sees.
+    """
+
+    def __init__(self, config: WorkerConfig, workers: int, address: str | None = None) -> None:
+        ray = import_ray()
+        self.ray = ray
+        self._owns_ray = not ray.is_initialized()
+        if self._owns_ray:
+            ray.init(address=address, ignore_reinit_error=True, include_dashboard=False)
+        actor_class = ray.remote(EpisodeWorker)
+        self.actors = [actor_class.remote(config) for _ in range(workers)]
+
+    def run(self, specs: Sequence[EpisodeSpec]) -> Iterator[tuple[EpisodeSpec, Outcome]]:
+        queue = list(reversed(specs))
+        in_flight: dict[Any, tuple[Any, EpisodeSpec]] = {}
+
+        def hand_out(actor: Any) -> None:
+            if queue:
+                spec = queue.pop()
+                in_flight[actor.run.remote(spec)] = (actor, spec)
+
+        for actor in self.actors:
+            hand_out(actor)
+        while in_flight:
+            (ref,), _ = self.ray.wait(list(in_flight), num_returns=1)
+            actor, spec = in_flight.pop(ref)
+            outcome = self.ray.get(ref)
+            hand_out(actor)
+            yield spec, outcome
+
+    def close(self) -> None:
+        for actor in self.actors:
+            self.ray.get(actor.close.remote())
+            self.ray.kill(actor)
+        if self._owns_ray:
+            self.ray.shutdown()
+
+
+def import_ray() -> Any:
+    """Ray is an optional extra: import it only when asked for, with the install line if absent."""
+    try:
+        import ray
+    except ImportError:
+        ray = None
+    if not callable(getattr(ray, "init", None)):  # absent, or a stray ray/ folder on sys.path
+        raise EvaluationError(
+            "--backend ray needs Ray, which is not installed: pip install 'comani[ray]' "
+            "(or use --backend local)"
+        )
+    return ray
+
+
+def check_backend_options(name: str, workers: int, ray_address: str | None) -> None:
+    """Refuse bad backend options before a run directory is touched."""
+    if name not in BACKENDS:
+        raise EvaluationError(f"unknown backend {name!r}; choose one of: {', '.join(BACKENDS)}")
+    if workers < 1:
+        raise EvaluationError(f"--workers must be at least 1, got {workers}")
+    if ray_address is not None and name != "ray":
+        raise EvaluationError("--ray-address needs --backend ray")
+    if name == "ray":
+        import_ray()
+
+
+def make_backend(name: str, config: WorkerConfig, workers: int = 1,
+                 ray_address: str | None = None) -> Backend:
+    check_backend_options(name, workers, ray_address)
+    if name == "ray":
+        return RayBackend(config, workers, ray_address)
+    return InProcessBackend(config) if workers == 1 else ProcessPoolBackend(config, workers)

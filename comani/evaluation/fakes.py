@@ -1,0 +1,167 @@
+"""Test doubles for the evaluation pipeline: a tiny point-mass "env", a rollout for it, policies.
+
+They let the runner, its workers, resume and replays be tested in milliseconds without MuJoCo,
+and they show the smallest thing that satisfies each contract. The physics is one line: the TCP
+moves a capped distance towards the commanded position; an episode succeeds when the TCP ends
+within ``SUCCESS_RADIUS`` of the patient. Scenes are a pure function of the initial state
+index; the ``noisy`` policy draws from NumPy's global RNG, which the runner seeds per episode.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from comani.protocol import PolicyOutputError, validate_output
+from comani.sim.state import Pose, WorldState
+from comani.tasks import SCENE_OBJECTS, Entity, Subtask, Task
+
+SUCCESS_RADIUS = 0.02
+MAX_MOVE = 0.05  # metres per step
+DEFAULT_STEPS = 6  # reach 0.3 m: about half the episodes succeed
+IDENTITY_QUAT = np.array([1.0, 0.0, 0.0, 0.0])
+
+
+class FakeEnv:
+    """The ``CoManiEnv`` interface the runner and the benchmark use, on a point mass.
+
+    Counts what the runner does with it (episodes per env, closing) so tests can check it.
+    Initial state k is a pure function of k, like the suite's matched initial states.
+    """
+
+    geometry = None  # no collision boxes: replays skip goal predicates
+
+    def __init__(self, suite: str = "mod", camera: bool = False, image_size: int = 16,
+                 control: str = "absolute", seed: int = 0) -> None:
+        self.suite, self.camera, self.image_size, self.control = suite, camera, image_size, control
+        self.episodes = 0
+        self.closed = False
+        self.step_count = 0
+
+    def set_observation_keys(self, keys: frozenset[str]) -> None:
+        self.camera = self.camera or "rgb" in keys
+
+    def reset(self, task: Task, init_index: int) -> dict[str, Any]:
+        self.episodes += 1
+        self.step_count = 0
+        rng = np.random.default_rng(init_index)
+        self.objects = {e: rng.uniform(-0.3, 0.3, size=3) for e in SCENE_OBJECTS}
+        self.eef = np.zeros(3)
+        return self.observe()
+
+    def step(self, action: np.ndarray) -> tuple[dict[str, Any], dict[str, Any]]:
+        delta = np.asarray(action[:3], float) - self.eef
+        distance = float(np.linalg.norm(delta))
+        self.eef = self.eef + delta * min(1.0, MAX_MOVE / max(distance, 1e-9))
+        self.step_count += 1
+        return self.observe(), {"world": self.world_state()}
+
+    def world_state(self) -> WorldState:
+        poses = {e: Pose(p.copy(), IDENTITY_QUAT.copy()) for e, p in self.objects.items()}
+        return WorldState(step=self.step_count, poses=poses, knob_angle=0.0,
+                          eef=Pose(self.eef.copy(), IDENTITY_QUAT.copy()), gripper_opening=0.08)
+
+    def observe(self, keys: frozenset[str] = frozenset()) -> dict[str, Any]:
+        names = np.array([e.value for e in SCENE_OBJECTS])
+        obs: dict[str, Any] = {
+            "eef_pos": self.eef.copy(),
+            "eef_quat": IDENTITY_QUAT.copy(),
+            "gripper_opening": np.array([0.08]),
+            "object_names": names,
+            "object_poses": np.array([[*self.objects[e], *IDENTITY_QUAT] for e in SCENE_OBJECTS]),
+        }
+        if self.camera:
+            shade = int(np.clip(128 + 400 * self.eef[0], 0, 255))
+            obs["rgb"] = np.full((self.image_size, self.image_size, 3), shade, np.uint8)
+            obs["patient_points"] = np.repeat(self.objects[Entity.BOWL][None], 4, axis=0)
+        return obs
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def make_env(suite: str, camera: bool = False, image_size: int = 16, control: str = "absolute",
+             seed: int = 0) -> FakeEnv:
+    """Same signature as ``comani.sim.make_env``."""
+    return FakeEnv(suite, camera, image_size, control, seed)
+
+
+def run_episode(env: FakeEnv, policy: Any, task: Task, init_index: int, *, switch: str = "es",
+                seed: int = 0, max_steps: int | None = None, recorder: Any = None
+                ) -> dict[str, Any]:
+    """The fake env's rollout: like the real one, a bad policy answer fails the episode.
+
+    A policy that *raises* is not caught here on purpose, so tests also exercise the runner's
+    own safety net for rollouts that let exceptions escape.
+    """
+    start = time.perf_counter()
+    env.set_observation_keys(frozenset(getattr(policy, "observation_keys", ())))
+    obs = env.reset(task, init_index)
+    steps, error = 0, None
+    subtask = task.subtasks[0]
+    patient = env.objects.get(subtask.patient, np.zeros(3))
+    policy.reset(subtask.instruction, subtask)
+    try:
+        if recorder is not None:
+            recorder.log_step(0, obs, env.world_state(), None)
+        for steps in range(1, (max_steps or DEFAULT_STEPS) + 1):
+            out = policy.infer(obs)
+            actions, _ = validate_output(out)
+            obs, info = env.step(actions[0])
+            if recorder is not None:
+                recorder.log_step(steps, obs, info["world"], out)
+    except PolicyOutputError as exc:
+        error = f"PolicyOutputError: {exc}"
+    finally:
+        if recorder is not None:
+            recorder.close()
+    success = error is None and float(np.linalg.norm(env.eef - patient)) < SUCCESS_RADIUS
+    return {
+        "success": success,
+        "acsr": success,
+        "subtasks": [{"completed_step": steps if success else None, "goal_at_end": success,
+                      "reason": error or ("reached the patient" if success else "too far")}
+                     for _ in task.subtasks],
+        "steps": steps,
+        "final_eef": env.eef.tolist(),  # like the real result's final_world: exposes any drift
+        "wall_time": time.perf_counter() - start,
+        "error": error,
+    }
+
+
+class FakePolicy:
+    """Heads for the patient's position; ``variant`` selects a failure mode for tests."""
+
+    observation_keys: frozenset[str] = frozenset()
+
+    def __init__(self, variant: str | None = None) -> None:
+        self.variant = variant
+        self.patient: Entity | None = None
+
+    def reset(self, instruction: str, graph: Subtask) -> None:
+        self.patient = graph.patient
+
+    def infer(self, obs: Mapping[str, Any]) -> dict[str, Any]:
+        if self.variant == "raise":
+            raise RuntimeError("fake policy failure")
+        if self.variant == "slow":  # gives a test time to kill the run mid-way
+            time.sleep(0.01)
+        names = list(np.asarray(obs["object_names"]))
+        goal = np.asarray(obs["object_poses"])[names.index(self.patient.value), :3]
+        action = np.concatenate([goal, np.zeros(3), [1.0]])
+        if self.variant == "noisy":
+            action[:3] += np.random.normal(0.0, 0.004, size=3)
+        if self.variant == "nan":
+            action[0] = np.nan
+        if self.variant == "shape":
+            return {"actions": action[:5]}
+        return {"actions": action[None], "progress": 0.5}
+
+
+def make_policy(checkpoint: str | None = None, variant: str | None = None,
+                **kwargs: Any) -> FakePolicy:
+    """Registered-style factory, so tests resolve it by import path like a user policy."""
+    return FakePolicy(variant)
