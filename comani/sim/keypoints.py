@@ -18,8 +18,10 @@ from __future__ import annotations
 
 import numpy as np
 
-ROOT_DEPTH = 0.105
-BASE_DEPTH = 0.055
+# Measured on robosuite 1.5.2's Panda gripper (TCP = its grip site): the hand flange is 0.097 m
+# behind the TCP, the finger bodies' origins 0.0446 m behind it; the fingers open to 0.08 m.
+ROOT_DEPTH = 0.097
+BASE_DEPTH = 0.0446
 BASE_HALF_WIDTH = 0.04
 KEYPOINT_NAMES = (
     "root",

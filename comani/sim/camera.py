@@ -1,0 +1,175 @@
+"""The default camera: pinhole model, extrinsics, and cheap headless renders of it.
+
+Camera-frame points (``*_points`` observations) use the **OpenCV convention**: x to image-right,
+y to image-down, z forward along the optical axis (depth > 0). ``cam_extrinsics`` is the
+camera-to-world transform in that convention, ``cam_intrinsics`` the matching pinhole matrix
+(pixel (u, v) has its centre at (u + 0.5, v + 0.5)). The default camera looks over the robot's
+shoulder with image-right = world -y = the robot's right (docs/conventions.md).
+
+Renders hide collision geoms (group 0) and all sites, so RGB, depth and segmentation show what a
+real camera would see.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import mujoco
+import numpy as np
+
+from comani.sim.scene import DEFAULT_CAMERA
+
+if TYPE_CHECKING:
+    from comani.sim.env import CoManiEnv
+
+#: MuJoCo camera axes (x right, y up, looking along -z) -> OpenCV axes (x right, y down, +z).
+MUJOCO_TO_OPENCV = np.diag([1.0, -1.0, -1.0])
+
+
+def visible_geoms_option() -> mujoco.MjvOption:
+    """Scene option that shows visual geoms only: no collision boxes (group 0), no sites."""
+    option = mujoco.MjvOption()
+    option.geomgroup[:] = 1
+    option.geomgroup[0] = 0
+    option.sitegroup[:] = 0
+    return option
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    """Pinhole intrinsics and camera-to-world extrinsics (OpenCV axes) for one image size."""
+
+    intrinsics: np.ndarray  # (3, 3)
+    extrinsics: np.ndarray  # (4, 4) camera -> world
+    width: int
+    height: int
+
+    def world_to_camera(self, points: np.ndarray) -> np.ndarray:
+        rot, trans = self.extrinsics[:3, :3], self.extrinsics[:3, 3]
+        return (np.asarray(points) - trans) @ rot
+
+    def camera_to_world(self, points: np.ndarray) -> np.ndarray:
+        rot, trans = self.extrinsics[:3, :3], self.extrinsics[:3, 3]
+        return np.asarray(points) @ rot.T + trans
+
+    def project(self, points_cam: np.ndarray) -> np.ndarray:
+        """(N, 3) camera-frame points -> (N, 2) continuous pixel coordinates (u, v)."""
+        uvw = np.asarray(points_cam) @ self.intrinsics.T
+        return uvw[:, :2] / uvw[:, 2:3]
+
+    def back_project(self, depth: np.ndarray, pixels: np.ndarray | None = None) -> np.ndarray:
+        """Depth image -> camera-frame points, for all pixels or the (N, 2) (row, col) given."""
+        if pixels is None:
+            rows, cols = np.indices(depth.shape)
+            rows, cols = rows.reshape(-1), cols.reshape(-1)
+        else:
+            rows, cols = pixels[:, 0], pixels[:, 1]
+        z = depth[rows, cols].astype(float)
+        fx, fy = self.intrinsics[0, 0], self.intrinsics[1, 1]
+        cx, cy = self.intrinsics[0, 2], self.intrinsics[1, 2]
+        x = (cols + 0.5 - cx) / fx * z
+        y = (rows + 0.5 - cy) / fy * z
+        return np.stack([x, y, z], axis=1)
+
+
+def camera_model(env: CoManiEnv, width: int | None = None, height: int | None = None,
+                 camera: str = DEFAULT_CAMERA) -> CameraModel:
+    width = int(width or env.image_size)
+    height = int(height or env.image_size)
+    cam = mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+    if cam < 0:
+        raise KeyError(f"camera {camera!r} is not in the model")
+    fovy = np.deg2rad(env.model.cam_fovy[cam])
+    focal = 0.5 * height / np.tan(0.5 * fovy)
+    intrinsics = np.array([[focal, 0.0, width / 2], [0.0, focal, height / 2], [0.0, 0.0, 1.0]])
+    extrinsics = np.eye(4)
+    extrinsics[:3, :3] = env.data.cam_xmat[cam].reshape(3, 3) @ MUJOCO_TO_OPENCV
+    extrinsics[:3, 3] = env.data.cam_xpos[cam]
+    return CameraModel(intrinsics, extrinsics, width, height)
+
+
+@dataclass
+class RenderedFrame:
+    """What one camera shot produced; only the requested images are filled in."""
+
+    camera: CameraModel
+    rgb: np.ndarray | None = None
+    depth: np.ndarray | None = None  # metres along the optical axis; background = inf
+    segmentation: np.ndarray | None = None  # owner ids (comani.sim.model_index.OWNER_LABELS)
+
+
+_OPTION = None
+
+
+def _metric_depth(buffer: np.ndarray, model: mujoco.MjModel) -> np.ndarray:
+    """OpenGL reversed-Z depth buffer -> metres along the optical axis (MuJoCo's conversion)."""
+    extent = model.stat.extent
+    near = np.float32(model.vis.map.znear * extent)
+    far = np.float32(model.vis.map.zfar * extent)
+    c_coef = -(far + near) / (far - near)
+    d_coef = -(np.float32(2) * far * near) / (far - near)
+    c_coef = np.float32(-0.5) * c_coef - np.float32(0.5)  # reversed-Z projection
+    d_coef = np.float32(-0.5) * d_coef
+    return (d_coef / (buffer.astype(np.float64) + c_coef)).astype(np.float32)
+
+
+def depth_and_segmentation(renderer: mujoco.Renderer) -> tuple[np.ndarray, np.ndarray]:
+    """Depth (metres) and geom ids (-1 = background) from ONE segmentation-mode render.
+
+    ``mujoco.Renderer`` renders twice for depth + segmentation, although its depth mode already
+    draws in segmentation colours: reading both buffers of one draw halves perception's render
+    cost. It relies on the Renderer's internals of mujoco 3.9 (pinned);
+    ``tests/test_perception.py`` checks it against the two separate renders.
+    """
+    scene, context, rect = renderer._scene, renderer._mjr_context, renderer._rect
+    flags = scene.flags.copy()
+    scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = True
+    scene.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = True
+    try:
+        if renderer._gl_context:
+            renderer._gl_context.make_current()
+        colour = np.empty((rect.height, rect.width, 3), dtype=np.uint8)
+        depth = np.empty((rect.height, rect.width), dtype=np.float32)
+        mujoco.mjr_render(rect, scene, context)
+        mujoco.mjr_readPixels(colour, depth, rect, context)
+    finally:
+        np.copyto(scene.flags, flags)
+    segid = (colour[..., 0].astype(np.int64) + (colour[..., 1].astype(np.int64) << 8)
+             + (colour[..., 2].astype(np.int64) << 16))
+    lookup = np.full(scene.ngeom + 1, -1, dtype=np.int64)
+    for geom in scene.geoms[: scene.ngeom]:
+        if geom.segid != -1 and geom.objtype == mujoco.mjtObj.mjOBJ_GEOM:
+            lookup[geom.segid + 1] = geom.objid
+    geom_ids = lookup[np.clip(segid, 0, scene.ngeom)]
+    return np.flipud(_metric_depth(depth, renderer._model)), np.flipud(geom_ids)
+
+
+def render_frame(env: CoManiEnv, images: frozenset[str], width: int | None = None,
+                 height: int | None = None) -> RenderedFrame:
+    """Render the requested images (``rgb``, ``depth``, ``segmentation``) from one scene update."""
+    global _OPTION
+    if _OPTION is None:
+        _OPTION = visible_geoms_option()
+    camera = camera_model(env, width, height)
+    frame = RenderedFrame(camera)
+    if not images:
+        return frame
+    renderer = env.renderer(camera.width, camera.height)
+    renderer.update_scene(env.data, camera=DEFAULT_CAMERA, scene_option=_OPTION)
+    if "rgb" in images:
+        frame.rgb = renderer.render().copy()
+    if images & {"depth", "segmentation"}:
+        depth, geom_ids = depth_and_segmentation(renderer)
+        far = env.model.stat.extent * env.model.vis.map.zfar
+        depth[depth >= 0.999 * far] = np.inf
+        frame.depth = depth
+        seg = np.zeros(geom_ids.shape, dtype=np.int32)
+        hit = geom_ids >= 0
+        seg[hit] = env.index.geom_owner[geom_ids[hit]]
+        frame.segmentation = seg
+    return frame
+
+
+def render_rgb(env: CoManiEnv, width: int | None = None, height: int | None = None) -> np.ndarray:
+    return render_frame(env, frozenset({"rgb"}), width, height).rgb
