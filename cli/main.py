@@ -10,6 +10,10 @@ import importlib
 import os
 import sys
 
+# Idle OpenMP threads spin by default; on a loaded 2-core machine that made torch inference
+# 10-100x slower (measured in benchmarks/bench_policy.py). Set before anything imports torch.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 import typer
 
 try:  # typer >= 0.20 vendors click; older ones use the click package

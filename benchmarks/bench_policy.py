@@ -1,0 +1,181 @@
+"""GraphPoint inference latency per 10-action chunk (the paper's 7.8 Hz policy-only figure).
+
+One chunk = the encoder once + ``flow_steps`` (10) Euler steps of the decoder, batch 1, plus the
+Kabsch pose recovery and camera-to-world conversion that :class:`GraphPointPolicy` does. Measured
+on untrained weights (latency does not depend on the values) with the fake text encoder
+(the real one only fills the embedding cache, outside the loop), ``torch.set_num_threads(2)``.
+
+Targets: >= 20 Hz for ``small`` and >= 7.8 Hz (the paper's RTX 5090 figure) for ``paper``.
+``--train-steps N`` also times N optimisation steps per config (sizing ``small``).
+CPU time per chunk is reported beside wall time: with one thread it approximates the latency on
+an idle machine. Results go to ``benchmarks/results/bench_policy-<time>.json`` with the CPU
+count and load average, because on shared machines the load changes the numbers by a factor.
+
+    python benchmarks/bench_policy.py --configs small,paper --calls 30
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+# Before torch starts OpenMP: spinning worker threads make 2 threads ~10x slower than 1 on an
+# oversubscribed machine (measured: small 526 ms -> 46 ms per chunk at load average 10).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:  # run as a script from anywhere
+    sys.path.insert(0, str(REPO))
+
+TARGET_HZ = {"small": 20.0, "paper": 7.8}
+
+
+def synthetic_observation(n_points: int = 32, seed: int = 0) -> dict[str, np.ndarray]:
+    """A plausible camera-frame observation (gripper above two objects)."""
+    from comani.sim.keypoints import gripper_keypoints
+
+    rng = np.random.default_rng(seed)
+    rot = np.diag([1.0, -1.0, -1.0])
+    return {
+        "actor_points": gripper_keypoints(np.array([0.0, 0.0, 1.0]), rot, 0.08),
+        "patient_points": rng.normal([0.1, 0.1, 1.1], 0.02, (n_points, 3)),
+        "target_points": rng.normal([-0.1, 0.1, 1.1], 0.04, (n_points, 3)),
+        "cam_extrinsics": np.eye(4),
+        "eef_pos": np.zeros(3),
+        "eef_quat": np.array([1.0, 0.0, 0.0, 0.0]),
+    }
+
+
+def time_config(name: str, calls: int, warmup: int) -> dict[str, Any]:
+    import torch
+
+    from comani.tasks import suite_tasks
+    from policies.graphpoint import make_policy
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "untrained model" is the point here
+        policy = make_policy(config=name, text_encoder="fake")
+    task = suite_tasks("mod")[0]
+    policy.reset(task.instruction, task.subtasks[0])
+    obs = synthetic_observation()
+    for _ in range(warmup):
+        policy.infer(obs)
+    seconds, cpu_seconds = [], []
+    with torch.inference_mode():
+        for _ in range(calls):
+            start, cpu_start = time.perf_counter(), time.process_time()
+            out = policy.infer(obs)
+            seconds.append(time.perf_counter() - start)
+            cpu_seconds.append(time.process_time() - cpu_start)
+    assert out["actions"].shape == (10, 7)
+    median = statistics.median(seconds)
+    cfg = policy.model.config
+    return {
+        "config": name, "d_model": cfg.d_model, "enc_layers": cfg.enc_layers,
+        "dec_layers": cfg.dec_layers, "n_points": cfg.n_points, "flow_steps": cfg.flow_steps,
+        "parameters": sum(p.numel() for p in policy.model.parameters()),
+        "median_ms": 1e3 * median, "p95_ms": 1e3 * float(np.percentile(seconds, 95)),
+        "cpu_median_ms": 1e3 * statistics.median(cpu_seconds),
+        "chunks_per_s": 1.0 / median, "target_hz": TARGET_HZ.get(name),
+        "meets_target": (1.0 / median) >= TARGET_HZ.get(name, 0.0),
+    }
+
+
+def time_training(name: str, steps: int) -> dict[str, Any]:
+    """Seconds per optimisation step (forward + backward + AdamW) at the config's batch size,
+    on synthetic windows; what sizes the ``small`` config for a 2-core CPU."""
+    import tempfile
+
+    import torch
+    from torch.utils.data import default_collate
+
+    from comani.tasks import suite_tasks
+    from policies.common.dataset import write_synthetic_dataset
+    from policies.graphpoint import GraphPointModel, get_config
+    from policies.graphpoint.training import build_language_cache, fit_normalizer, make_dataset
+
+    cfg = get_config(name, text_encoder="fake")
+    with tempfile.TemporaryDirectory() as tmp:
+        data = write_synthetic_dataset(Path(tmp) / "bench.hdf5", suite_tasks("mod")[:4],
+                                       demos_per_task=4, length=60)
+        dataset = make_dataset(data, cfg, split=None)
+        model = GraphPointModel(cfg, build_language_cache(cfg))
+        model.normalizer = fit_normalizer(model, dataset)
+        rng = np.random.default_rng(0)
+        batches = [default_collate([dataset[int(i)] for i in rng.choice(len(dataset),
+                                                                         cfg.batch_size)])
+                   for _ in range(2)]
+    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr)
+    seconds, cpu_seconds = [], []
+    for step in range(steps + 1):  # the first step warms up
+        start, cpu_start = time.perf_counter(), time.process_time()
+        loss, _ = model.compute_loss(batches[step % 2])
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        if step:
+            seconds.append(time.perf_counter() - start)
+            cpu_seconds.append(time.process_time() - cpu_start)
+    median = statistics.median(seconds)
+    return {"config": name, "batch_size": cfg.batch_size, "train_step_s": median,
+            "train_step_cpu_s": statistics.median(cpu_seconds),
+            "hours_for_config_steps": median * cfg.steps / 3600, "config_steps": cfg.steps}
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--configs", default="small,paper")
+    parser.add_argument("--calls", type=int, default=30)
+    parser.add_argument("--warmup", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--train-steps", type=int, default=0,
+                        help="also time this many training steps per config")
+    parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
+    args = parser.parse_args(argv)
+
+    import torch
+
+    from comani import __version__
+
+    torch.set_num_threads(args.threads)
+    load_before = os.getloadavg()
+    rows = [time_config(name.strip(), args.calls, args.warmup)
+            for name in args.configs.split(",") if name.strip()]
+    training = [time_training(name.strip(), args.train_steps)
+                for name in args.configs.split(",") if name.strip() and args.train_steps]
+    report = {"benchmark": "bench_policy", "comani": __version__, "torch": torch.__version__,
+              "threads": args.threads, "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
+              "cpu_count": os.cpu_count(),
+              "machine": platform.processor() or platform.machine(),
+              "load_average_before": load_before, "load_average_after": os.getloadavg(),
+              "results": rows, "training": training}
+    for row in rows:
+        verdict = "meets" if row["meets_target"] else "MISSES"
+        print(f"{row['config']:>6}: {row['median_ms']:7.1f} ms median, {row['p95_ms']:7.1f} ms "
+              f"p95 per 10-action chunk -> {row['chunks_per_s']:5.1f} Hz ({verdict} the "
+              f"{row['target_hz']} Hz target); CPU time {row['cpu_median_ms']:.1f} ms")
+    for row in training:
+        print(f"{row['config']:>6}: {row['train_step_s']:.3f} s per training step at batch "
+              f"{row['batch_size']} (CPU time {row['train_step_cpu_s']:.3f} s) -> "
+              f"{row['hours_for_config_steps']:.1f} h for {row['config_steps']} steps")
+    print(f"load average before/after: {load_before[0]:.1f} / {os.getloadavg()[0]:.1f} on "
+          f"{os.cpu_count()} CPUs")
+    args.out.mkdir(parents=True, exist_ok=True)
+    path = args.out / f"bench_policy-{time.strftime('%Y%m%d-%H%M%S')}.json"
+    path.write_text(json.dumps(report, indent=2))
+    print(f"wrote {path}")
+    return report
+
+
+if __name__ == "__main__":
+    main()

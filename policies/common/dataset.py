@@ -1,0 +1,401 @@
+"""Windowed training samples over CoMani's HDF5 datasets (robomimic layout + CoMani metadata).
+
+Every learned policy trains on the same windows, so they are cut here once: at step ``t`` of a
+demo, observation frames ``t-(n_obs-1)*stride .. t`` (clamped at 0), future frames
+``t+1 .. t+horizon`` (clamped at ``T-1``), the frame where the active subtask started (GraphPoint's
+rotate reference), the progress label and the task's identity and language. A model picks the
+arrays it needs by name; names are dataset paths inside a demo (``actions``) or observation keys
+(``actor_points`` for ``obs/actor_points``).
+
+Small arrays are loaded into memory; large ones (``rgb``, ``depth``, ``scene_points``) can be
+read per sample with ``lazy_keys``, so image baselines do not need the whole file in RAM.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from comani.tasks import PaperIndex, Split, Suite, get_task
+
+#: Top-level arrays of a demo group; any other name is looked up under ``obs/``.
+TOP_LEVEL_KEYS = frozenset({"actions", "states", "rewards", "dones"})
+
+
+class DatasetFormatError(ValueError):
+    """The HDF5 file does not follow the CoMani dataset contract."""
+
+
+@dataclass(frozen=True)
+class DemoInfo:
+    """One demo's identity, read from its ``comani`` attribute."""
+
+    file_index: int
+    name: str
+    length: int
+    suite: str
+    paper_index: int
+    code_id: int
+    instruction: str
+    action: str
+    modifier: str
+    patient: str
+    target: str  # "" when the subtask has none (rotate)
+    subtask_starts: tuple[int, ...]
+    split: str
+
+    def subtask_start(self, t: int) -> int:
+        """First frame of the subtask active at frame ``t``."""
+        return max((s for s in self.subtask_starts if s <= t), default=0)
+
+    def task_dict(self) -> dict[str, Any]:
+        """What a sample carries about its task (both task numbers, as records must)."""
+        return {"suite": self.suite, "paper_index": self.paper_index, "code_id": self.code_id,
+                "instruction": self.instruction, "action": self.action,
+                "modifier": self.modifier, "patient": self.patient, "target": self.target,
+                "has_target": bool(self.target)}
+
+
+def _array_path(key: str) -> str:
+    return key if key in TOP_LEVEL_KEYS else f"obs/{key}"
+
+
+def _read_demo_info(file_index: int, name: str, group: h5py.Group, path: Path) -> DemoInfo:
+    try:
+        meta = json.loads(group.attrs["comani"])
+        subtask = meta["subtask"]
+        length = int(group.attrs.get("num_samples", group["actions"].shape[0]))
+        suite = Suite.parse(meta["suite"])
+        paper_index = int(meta["paper_index"])
+    except (KeyError, json.JSONDecodeError, ValueError) as exc:
+        raise DatasetFormatError(
+            f"{path}:{name} lacks valid 'comani' metadata ({exc}); regenerate it with "
+            "`comani generate` or see docs for the dataset contract"
+        ) from exc
+    split = get_task(suite, PaperIndex(suite, paper_index)).split.value
+    starts = tuple(sorted(int(b) for b in meta.get("subtask_boundaries") or [0]))
+    return DemoInfo(
+        file_index=file_index, name=name, length=length, suite=suite.value,
+        paper_index=paper_index, code_id=int(meta["code_id"]),
+        instruction=str(meta["instruction"]), action=str(subtask["action"]),
+        modifier=str(subtask["modifier"]), patient=str(subtask["patient"]),
+        target=str(subtask.get("target") or ""), subtask_starts=starts, split=split,
+    )
+
+
+def _mask_names(handle: h5py.File, split: str | None, path: Path) -> list[str]:
+    demos = sorted(handle["data"].keys(), key=lambda n: (len(n), n))
+    if split is None:
+        return demos
+    key = f"mask/{split}"
+    if key not in handle:
+        raise DatasetFormatError(f"{path} has no /{key} filter key; pass split=None to use all "
+                                 f"demos or add the mask")
+    return [n.decode() if isinstance(n, bytes) else str(n) for n in handle[key][()]]
+
+
+class WindowDataset(Dataset):
+    """(demo, t) windows over one or more CoMani HDF5 files.
+
+    ``tasks`` keeps only demos of those paper indices (per suite, e.g. ``{"mod": {0, 1}}`` or a
+    list of :class:`comani.tasks.Task`); OOD tasks are dropped unless ``include_ood`` (the paper
+    never trains on them).
+    """
+
+    def __init__(
+        self,
+        paths: str | Path | Sequence[str | Path],
+        obs_keys: Iterable[str],
+        future_keys: Iterable[str] = ("actions",),
+        start_keys: Iterable[str] = (),
+        n_obs: int = 10,
+        horizon: int = 10,
+        obs_stride: int = 1,
+        split: str | None = "train",
+        tasks: Iterable[Any] | None = None,
+        include_ood: bool = False,
+        lazy_keys: Iterable[str] = (),
+    ) -> None:
+        self.paths = [Path(p) for p in ([paths] if isinstance(paths, str | Path) else paths)]
+        self.obs_keys = tuple(obs_keys)
+        self.future_keys = tuple(future_keys)
+        self.start_keys = tuple(start_keys)
+        self.n_obs, self.horizon, self.obs_stride = int(n_obs), int(horizon), int(obs_stride)
+        self.lazy_keys = frozenset(lazy_keys)
+        wanted = _task_filter(tasks)
+        self.demos: list[DemoInfo] = []
+        self._arrays: list[dict[str, np.ndarray]] = []
+        self._handles: dict[int, h5py.File] = {}
+        all_keys = set(self.obs_keys) | set(self.future_keys) | set(self.start_keys)
+        for file_index, path in enumerate(self.paths):
+            if not path.exists():
+                raise FileNotFoundError(f"dataset {path} does not exist; generate it with "
+                                        "`comani generate` first")
+            with h5py.File(path, "r") as handle:
+                for name in _mask_names(handle, split, path):
+                    group = handle[f"data/{name}"]
+                    info = _read_demo_info(file_index, name, group, path)
+                    if info.split == Split.OOD.value and not include_ood:
+                        continue
+                    if wanted is not None and info.paper_index not in wanted.get(info.suite, ()):
+                        continue
+                    arrays = {}
+                    for key in all_keys - self.lazy_keys:
+                        if _array_path(key) not in group:
+                            raise DatasetFormatError(
+                                f"{path}:{name} has no '{_array_path(key)}'; this policy needs "
+                                f"it (regenerate the data with that observation enabled)")
+                        arrays[key] = np.asarray(group[_array_path(key)][()])
+                    if "obs/progress" in group:
+                        arrays["progress"] = np.asarray(group["obs/progress"][()], np.float32)
+                    self.demos.append(info)
+                    self._arrays.append(arrays)
+        if not self.demos:
+            raise DatasetFormatError(
+                f"no training demos selected from {', '.join(map(str, self.paths))} "
+                f"(split={split!r}, tasks filter={wanted}, include_ood={include_ood})")
+        self._index = np.array([(d, t) for d, info in enumerate(self.demos)
+                                for t in range(info.length)], dtype=np.int64)
+
+    def __len__(self) -> int:
+        return len(self._index)
+
+    # -- reading ---------------------------------------------------------------------------
+
+    def _frames(self, demo: int, key: str, frames: np.ndarray) -> np.ndarray:
+        if key not in self.lazy_keys:
+            return self._arrays[demo][key][frames]
+        info = self.demos[demo]
+        if info.file_index not in self._handles:  # opened per worker process, after fork
+            self._handles[info.file_index] = h5py.File(self.paths[info.file_index], "r")
+        data = self._handles[info.file_index][f"data/{info.name}/{_array_path(key)}"]
+        low, high = int(frames.min()), int(frames.max())
+        return np.asarray(data[low:high + 1])[frames - low]
+
+    def window_frames(self, demo: int, t: int) -> tuple[np.ndarray, np.ndarray]:
+        """Observation and future frame indices of sample (demo, t), clamped to the demo."""
+        last = self.demos[demo].length - 1
+        obs = t - self.obs_stride * np.arange(self.n_obs - 1, -1, -1)
+        future = t + np.arange(1, self.horizon + 1)
+        return np.clip(obs, 0, last), np.clip(future, 0, last)
+
+    def __getitem__(self, item: int) -> dict[str, Any]:
+        demo, t = (int(v) for v in self._index[item])
+        info = self.demos[demo]
+        obs_frames, future_frames = self.window_frames(demo, t)
+        start = np.array([info.subtask_start(t)])
+        sample: dict[str, Any] = {
+            "obs": {k: self._frames(demo, k, obs_frames) for k in self.obs_keys},
+            "future": {k: self._frames(demo, k, future_frames) for k in self.future_keys},
+            "start": {k: self._frames(demo, k, start)[0] for k in self.start_keys},
+            "obs_is_pad": t - self.obs_stride * np.arange(self.n_obs - 1, -1, -1) < 0,
+            "future_is_pad": t + np.arange(1, self.horizon + 1) > info.length - 1,
+            "task": info.task_dict(),
+            "index": np.array([demo, t]),
+        }
+        if "progress" in self._arrays[demo]:
+            sample["progress"] = np.float32(self._arrays[demo]["progress"][t])
+        return sample
+
+    # -- summaries -------------------------------------------------------------------------
+
+    def all_frames(self, key: str) -> np.ndarray:
+        """Every frame of ``key`` over the selected demos (for normalisation statistics)."""
+        return np.concatenate([self._frames(d, key, np.arange(info.length))
+                               for d, info in enumerate(self.demos)])
+
+    def vocabulary(self) -> list[str]:
+        """Every language string the samples can carry (for the embedding cache)."""
+        words = set()
+        for info in self.demos:
+            words.update((info.action, info.modifier, info.instruction))
+        return sorted(words)
+
+    def fingerprint(self) -> str:
+        """A content hash of the selected demos (names, metadata, actions, lengths).
+
+        Checkpoints store it, so resuming on different data is caught; hashing the actions
+        rather than every array keeps it fast on multi-GB files while still changing whenever
+        a demo is regenerated.
+        """
+        digest = hashlib.sha256()
+        for info in self.demos:
+            with h5py.File(self.paths[info.file_index], "r") as handle:
+                group = handle[f"data/{info.name}"]
+                digest.update(info.name.encode())
+                digest.update(str(group.attrs["comani"]).encode())
+                digest.update(np.ascontiguousarray(group["actions"][()]).tobytes())
+        return digest.hexdigest()[:16]
+
+    def summary(self) -> dict[str, Any]:
+        counts: dict[str, int] = {}
+        for info in self.demos:
+            label = f"{info.suite}:{info.paper_index} (code:{info.code_id})"
+            counts[label] = counts.get(label, 0) + 1
+        return {"files": [str(p) for p in self.paths], "demos": len(self.demos),
+                "samples": len(self), "demos_per_task": counts}
+
+
+def _task_filter(tasks: Iterable[Any] | None) -> dict[str, set[int]] | None:
+    if tasks is None:
+        return None
+    if isinstance(tasks, dict):
+        return {Suite.parse(k).value: {int(v) for v in vals} for k, vals in tasks.items()}
+    wanted: dict[str, set[int]] = {}
+    for task in tasks:
+        wanted.setdefault(task.suite.value, set()).add(task.paper_index.value)
+    return wanted
+
+
+def to_device(batch: Any, device: torch.device | str) -> Any:
+    """Move every tensor of a (nested) collated batch to ``device``."""
+    if isinstance(batch, torch.Tensor):
+        return batch.to(device, non_blocking=True)
+    if isinstance(batch, dict):
+        return {k: to_device(v, device) for k, v in batch.items()}
+    if isinstance(batch, list | tuple):
+        return type(batch)(to_device(v, device) for v in batch)
+    return batch
+
+
+# ------------------------------------------------------------------------------------------
+# Synthetic data in the contract's layout: for tests and smoke runs (no simulator needed).
+# ------------------------------------------------------------------------------------------
+
+#: A fixed camera-to-world transform for synthetic data: camera 1.2 m in front of and above the
+#: table centre, looking back at it, so camera and world axes really differ.
+SYNTHETIC_CAMERA = np.array([
+    [0.0, -0.6, 0.8, 1.0],
+    [-1.0, 0.0, 0.0, 0.0],
+    [0.0, -0.8, -0.6, 1.6],
+    [0.0, 0.0, 0.0, 1.0],
+])
+
+
+def _yaw_down_rotation(yaw: float) -> np.ndarray:
+    """A top-down gripper (approach axis = world -z) turned by ``yaw`` about world z."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    yaw_rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return yaw_rot @ np.diag([1.0, -1.0, -1.0])
+
+
+def synthetic_demo(task: Any, length: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """One scripted demo of an atomic ``task``: reach the patient, close, carry it to the goal
+    the modifier names (above the target for ``on``, 0.15 m along -y for ``right``), or turn it
+    a quarter turn for ``rotate``. Returns the contract's arrays (camera-frame points)."""
+    from comani.sim.keypoints import gripper_keypoints
+    from comani.sim.rotations import matrix_to_quat, matrix_to_rotvec
+
+    (subtask,) = task.subtasks
+    world_to_cam = np.linalg.inv(SYNTHETIC_CAMERA)
+    patient0 = np.array([rng.uniform(-0.1, 0.1), rng.uniform(0.0, 0.2), 0.85])
+    target0 = np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.25, -0.05), 0.85])
+    rotate = subtask.target is None
+    goal = (patient0 if rotate else target0 + ([0, 0, 0.06] if subtask.modifier.value == "on"
+                                               else [0, -0.15, 0]))
+    start = np.array([-0.15, 0.0, 1.05]) + rng.normal(0, 0.01, 3)
+    reach_end, close_end = length // 3, length // 2
+    yaw0 = rng.uniform(-0.3, 0.3)
+    patient_local = rng.uniform(-0.03, 0.03, (32, 3))
+    target_local = rng.uniform(-0.05, 0.05, (32, 3)) * [1, 1, 0.2]
+    pos, rot, opening, grip, patient, target = [], [], [], [], [], []
+    for t in range(length + 1):  # one extra pose: actions[t] is the pose at t+1
+        carry = float(np.clip((t - close_end) / max(length - close_end - 1, 1), 0, 1))
+        if t < reach_end:
+            tcp = start + (patient0 - start) * t / reach_end
+        elif t < close_end:
+            tcp = patient0.copy()
+        else:
+            tcp = patient0 + (goal - patient0) * carry + [0, 0, 0.08 * np.sin(np.pi * carry)]
+        yaw = yaw0 + (np.pi / 2 * carry if rotate else 0.0)
+        closed = t >= (reach_end + close_end) // 2
+        pos.append(tcp)
+        rot.append(_yaw_down_rotation(yaw))
+        opening.append(0.04 if closed else 0.08)
+        grip.append(1.0 if closed else -1.0)
+        centre = tcp if t >= close_end else patient0
+        turn = _yaw_down_rotation(yaw - yaw0) @ np.diag([1.0, -1.0, -1.0])
+        patient.append(centre + patient_local @ turn.T)
+        target.append(np.zeros((32, 3)) if rotate else target0 + target_local)
+    pos, rot = np.array(pos), np.array(rot)
+
+    def to_cam(points: np.ndarray) -> np.ndarray:
+        return points @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
+
+    actor = np.array([gripper_keypoints(p, r, o) for p, r, o in zip(pos, rot, opening,
+                                                                     strict=True)])
+    quat = np.array([matrix_to_quat(r) for r in rot])
+    rotvec = np.array([matrix_to_rotvec(r) for r in rot])
+    target_cam = np.zeros((length, 32, 3)) if rotate else to_cam(np.array(target))[:length]
+    return {
+        "actions": np.concatenate([pos[1:], rotvec[1:], np.array(grip)[1:, None]], 1),
+        "states": np.zeros((length, 10)),
+        "rewards": (np.arange(length) == length - 1).astype(np.float64),
+        "dones": (np.arange(length) == length - 1).astype(np.int64),
+        "obs/eef_pos": pos[:length],
+        "obs/eef_quat": quat[:length],
+        "obs/gripper_opening": np.array(opening)[:length, None],
+        "obs/joint_pos": np.zeros((length, 7)),
+        "obs/object_poses": np.zeros((length, 6, 7)),
+        "obs/knob_angle": np.zeros((length, 1)),
+        "obs/actor_points": to_cam(actor)[:length],
+        "obs/patient_points": to_cam(np.array(patient))[:length],
+        "obs/target_points": target_cam,
+        "obs/cam_extrinsics": np.repeat(SYNTHETIC_CAMERA[None], length, 0),
+        "obs/progress": np.linspace(0.0, 1.0, length),
+    }
+
+
+def write_synthetic_dataset(
+    path: str | Path, tasks: Sequence[Any], demos_per_task: int = 2, length: int = 40,
+    seed: int = 0,
+) -> Path:
+    """Write scripted demos of ``tasks`` (registry :class:`~comani.tasks.Task` objects) in the
+    dataset contract's layout; every fifth demo goes to ``/mask/valid``, the rest to ``train``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    float32_keys = {"actions", "obs/actor_points", "obs/patient_points", "obs/target_points",
+                    "obs/cam_extrinsics", "obs/progress", "obs/eef_pos", "obs/eef_quat",
+                    "obs/gripper_opening", "obs/joint_pos", "obs/object_poses", "obs/knob_angle"}
+    names: list[str] = []
+    suite = tasks[0].suite.value
+    with h5py.File(path, "w") as handle:
+        data = handle.create_group("data")
+        for task in tasks:
+            for _ in range(demos_per_task):
+                name = f"demo_{len(names)}"
+                arrays = synthetic_demo(task, length, rng)
+                group = data.create_group(name)
+                for key, value in arrays.items():
+                    group.create_dataset(
+                        key, data=value.astype(np.float32) if key in float32_keys else value)
+                group.attrs["num_samples"] = length
+                group.attrs["model_file"] = "<mujoco/>"
+                (subtask,) = task.subtasks
+                group.attrs["comani"] = json.dumps({
+                    "suite": task.suite.value, "paper_index": task.paper_index.value,
+                    "code_id": task.code_id.value, "instruction": subtask.instruction,
+                    "subtask": subtask.to_dict(), "init_index": len(names),
+                    "source_demo": None, "subtask_boundaries": [0], "seed": seed,
+                })
+                names.append(name)
+        data.attrs["total"] = len(names) * length
+        data.attrs["env_args"] = json.dumps({"env_name": f"CoMani-{suite}", "type": 1,
+                                             "env_kwargs": {}})
+        data.attrs["comani"] = json.dumps({"version": "synthetic", "suite": suite,
+                                           "scene_set_version": "synthetic"})
+        valid = [n for i, n in enumerate(names) if i % 5 == 4]
+        train = [n for n in names if n not in valid]
+        handle.create_dataset("mask/train", data=np.array(train, dtype="S"))
+        handle.create_dataset("mask/valid", data=np.array(valid or names[:1], dtype="S"))
+    return path

@@ -1,0 +1,61 @@
+"""GraphPoint: semantic entity graphs and point trajectories (the paper's method).
+
+``make_policy(checkpoint)`` loads a trained policy; ``make_policy(config="small")`` without a
+checkpoint builds an untrained one (latency benchmarks, smoke tests). Training lives in
+:mod:`policies.graphpoint.training`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from policies.graphpoint.configuration_graphpoint import (
+    CONFIGS,
+    VARIANTS,
+    GraphPointConfig,
+    get_config,
+)
+from policies.graphpoint.modeling_graphpoint import GraphPointModel, GraphPointPolicy
+
+__all__ = ["CONFIGS", "VARIANTS", "GraphPointConfig", "GraphPointModel", "GraphPointPolicy",
+           "get_config", "load_model", "make_policy"]
+
+
+def load_model(checkpoint: str | Path) -> GraphPointModel:
+    """Rebuild a trained model from a checkpoint file (or a run directory: its latest)."""
+    from policies.common.language import EmbeddingCache
+    from policies.common.normalization import Normalizer
+    from policies.common.training import check_compatible, code_version, load_checkpoint
+    from policies.graphpoint.training import POLICY_NAME
+
+    state = load_checkpoint(checkpoint, policy=POLICY_NAME)
+    config = GraphPointConfig.from_dict(state["config"])
+    extra = state["extra"]
+    model = GraphPointModel(config, EmbeddingCache.from_state_dict(extra["language"]),
+                            Normalizer.from_state_dict(extra["normalizer"]))
+    check_compatible(state, policy=POLICY_NAME, version=code_version(model),
+                     config=config.to_dict())
+    model.load_state_dict(state["model"])
+    return model
+
+
+def make_policy(checkpoint: str | Path | None = None, variant: str | None = None,
+                seed: int = 0, device: str = "cpu", config: str = "small",
+                **overrides: Any) -> GraphPointPolicy:
+    """A :class:`GraphPointPolicy`; ``variant`` must match the checkpoint's when both are given."""
+    if checkpoint is not None:
+        model = load_model(checkpoint)
+        if variant is not None and model.config.variant != variant:
+            raise ValueError(f"checkpoint {checkpoint} is variant {model.config.variant!r}, not "
+                             f"{variant!r}; pass the matching checkpoint or drop --variant")
+    else:
+        import warnings
+
+        from policies.graphpoint.training import build_language_cache
+
+        warnings.warn("graphpoint: no checkpoint given, using an UNTRAINED model (latency and "
+                      "wiring checks only); pass checkpoint=PATH for real results", stacklevel=2)
+        cfg = get_config(config, variant, **overrides)
+        model = GraphPointModel(cfg, build_language_cache(cfg))
+    return GraphPointPolicy(model.to(device), seed=seed)

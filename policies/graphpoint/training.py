@@ -1,0 +1,114 @@
+"""Train GraphPoint on CoMani HDF5 data with the shared loop (policies.common.training).
+
+``train(data, config="small", variant="no_rpc")`` builds the named config with the ablation
+applied, fits the normaliser on the training windows, embeds the closed language vocabulary
+once (the checkpoint carries both, so inference needs neither the data nor the text encoder),
+and optimises; re-running the same command resumes from the latest checkpoint.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import default_collate
+
+from comani.tasks import all_tasks
+from policies.common.dataset import WindowDataset
+from policies.common.language import EmbeddingCache, get_text_encoder
+from policies.common.normalization import Normalizer
+from policies.common.training import TrainConfig, latest_checkpoint, load_checkpoint, train_loop
+from policies.graphpoint.configuration_graphpoint import GraphPointConfig, get_config
+from policies.graphpoint.modeling_graphpoint import OBS_KEYS, GraphPointModel
+
+POLICY_NAME = "graphpoint"
+FUTURE_KEYS = ("actions", "actor_points")
+START_KEYS = ("actor_points", "patient_points", "target_points")
+TRAIN_SEED = 0
+#: Windows sampled to fit the normaliser (enough for stable statistics, quick to collect).
+NORMALIZER_SAMPLES = 1024
+
+
+def registry_vocabulary() -> list[str]:
+    """Every action word, modifier word and subtask instruction of the three suites, so one
+    cache serves Mod, Act and Seq (whose subtasks reuse Mod instructions)."""
+    words = set()
+    for task in all_tasks():
+        for subtask in task.subtasks:
+            words.update((subtask.action.value, subtask.modifier.value, subtask.instruction))
+    return sorted(words)
+
+
+def build_language_cache(config: GraphPointConfig,
+                         extra_words: Sequence[str] = ()) -> EmbeddingCache:
+    """Embed the vocabulary once with the frozen encoder (none for ``no_language``)."""
+    if config.language == "none":
+        return EmbeddingCache({}, "none")
+    encoder = get_text_encoder(config.text_encoder)
+    if encoder.dim != config.lang_dim:
+        raise ValueError(f"text encoder {encoder.name} gives {encoder.dim}-d vectors but the "
+                         f"config expects lang_dim={config.lang_dim}")
+    return EmbeddingCache.build([*registry_vocabulary(), *extra_words], encoder)
+
+
+def fit_normalizer(model: GraphPointModel, dataset: WindowDataset, seed: int = 0) -> Normalizer:
+    """Point statistics (one isotropic scale, so geometry keeps its shape) and per-dimension
+    statistics of the trajectory target, from a fixed random subset of training windows."""
+    rng = np.random.default_rng(seed)
+    picks = rng.choice(len(dataset), size=min(NORMALIZER_SAMPLES, len(dataset)), replace=False)
+    batch = default_collate([dataset[int(i)] for i in picks])
+    with torch.no_grad():
+        geo = model.geometry(batch["obs"], batch["future"])
+    has_target = torch.as_tensor(batch["task"]["has_target"]).bool()
+    points = [geo["actor"].reshape(-1, 3), geo["patient"].reshape(-1, 3),
+              geo["target"][has_target].reshape(-1, 3)]
+    normalizer = Normalizer()
+    normalizer.fit("points", torch.cat(points).numpy(), mode="scale")
+    normalizer.fit("target", geo["target_traj"].reshape(-1, model.config.target_dim).numpy(),
+                   mode="meanstd")
+    return normalizer
+
+
+def make_dataset(data: str | Path | Sequence[str | Path], config: GraphPointConfig,
+                 **kwargs: Any) -> WindowDataset:
+    return WindowDataset(data, obs_keys=OBS_KEYS, future_keys=FUTURE_KEYS, start_keys=START_KEYS,
+                         n_obs=config.n_obs, horizon=config.horizon,
+                         obs_stride=config.obs_stride, **kwargs)
+
+
+def default_out_dir(config: GraphPointConfig) -> Path:
+    return Path("runs") / "-".join(filter(None, [POLICY_NAME, config.name, config.variant]))
+
+
+def train(data: str | Path | Sequence[str | Path], config: str | GraphPointConfig = "small",
+          steps: int | None = None, out_dir: str | Path | None = None, resume: bool = True,
+          variant: str | None = None, **overrides: Any) -> Path:
+    """Train (or resume) GraphPoint; returns the final checkpoint path.
+
+    ``overrides`` set config fields (``batch_size=8``, ``text_encoder="fake"``, ...).
+    """
+    cfg = get_config(config, variant, **overrides)
+    torch.manual_seed(TRAIN_SEED)  # reproducible initial weights and point subsets
+    out_dir = Path(out_dir) if out_dir is not None else default_out_dir(cfg)
+    dataset = make_dataset(data, cfg)
+    previous = latest_checkpoint(out_dir) if resume else None
+    if previous is not None:  # resume with the run's own statistics and embeddings
+        extra = load_checkpoint(previous, policy=POLICY_NAME)["extra"]
+        language = EmbeddingCache.from_state_dict(extra["language"])
+        model = GraphPointModel(cfg, language, Normalizer.from_state_dict(extra["normalizer"]))
+    else:
+        model = GraphPointModel(cfg, build_language_cache(cfg, dataset.vocabulary()))
+        model.normalizer = fit_normalizer(model, dataset)
+    train_config = TrainConfig(steps=steps or cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr,
+                               warmup_steps=cfg.warmup_steps, save_every=cfg.save_every,
+                               threads=cfg.threads, seed=TRAIN_SEED)
+    result = train_loop(
+        model, dataset, train_config, out_dir, policy=POLICY_NAME, config=cfg.to_dict(),
+        dataset_hash=dataset.fingerprint(), resume=resume,
+        extra={"normalizer": model.normalizer.state_dict(),
+               "language": model.language.state_dict(), "dataset": dataset.summary()},
+    )
+    return result.checkpoint

@@ -1,0 +1,233 @@
+"""The shared pieces every learned policy uses: windowed dataset, normaliser, training loop."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from comani.tasks import Split, suite_tasks
+from policies.common.dataset import DatasetFormatError, WindowDataset, write_synthetic_dataset
+from policies.common.normalization import FeatureStats, Normalizer
+from policies.common.training import (
+    CheckpointMismatchError,
+    TrainConfig,
+    latest_checkpoint,
+    load_checkpoint,
+    train_loop,
+)
+
+LENGTH = 20
+
+
+@pytest.fixture(autouse=True)
+def _one_thread() -> None:
+    torch.set_num_threads(1)  # the CI machines are shared; two threads contend badly
+
+
+@pytest.fixture(scope="module")
+def act_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Act tasks 3 (rotate, ID), 4 (sweep, ID) and 8 (rotate, OOD): 5 demos each."""
+    tasks = [t for t in suite_tasks("act") if t.paper_index.value in (3, 4, 8)]
+    return write_synthetic_dataset(tmp_path_factory.mktemp("data") / "act.hdf5", tasks,
+                                   demos_per_task=5, length=LENGTH)
+
+
+# -- dataset -------------------------------------------------------------------------------
+
+def test_windows_clamp_at_demo_edges(act_file: Path) -> None:
+    ds = WindowDataset(act_file, obs_keys=["actor_points"], future_keys=["actions"], n_obs=4,
+                       horizon=5)
+    obs, future = ds.window_frames(0, 1)
+    assert obs.tolist() == [0, 0, 0, 1]
+    assert future.tolist() == [2, 3, 4, 5, 6]
+    obs, future = ds.window_frames(0, LENGTH - 2)
+    assert future.tolist() == [LENGTH - 1] * 5
+    sample = ds[1]
+    assert sample["obs"]["actor_points"].shape == (4, 6, 3)
+    assert sample["future"]["actions"].shape == (5, 7)
+    assert sample["obs_is_pad"].tolist() == [True, True, False, False]
+    with h5py.File(act_file) as f:
+        name = ds.demos[0].name
+        raw = f[f"data/{name}/obs/actor_points"][()]
+        actions = f[f"data/{name}/actions"][()]
+    np.testing.assert_array_equal(sample["obs"]["actor_points"][0], raw[0])
+    np.testing.assert_array_equal(sample["future"]["actions"], actions[2:7])
+    strided = WindowDataset(act_file, obs_keys=["actor_points"], n_obs=3, obs_stride=4)
+    assert strided.window_frames(0, 9)[0].tolist() == [1, 5, 9]
+    assert strided[9]["obs_is_pad"].tolist() == [False, False, False]
+    assert strided[5]["obs_is_pad"].tolist() == [True, False, False]
+
+
+def test_ood_tasks_are_left_out_unless_asked(act_file: Path) -> None:
+    ds = WindowDataset(act_file, obs_keys=["actor_points"], split=None)
+    assert {d.paper_index for d in ds.demos} == {3, 4}
+    assert all(d.split == Split.ID.value for d in ds.demos)
+    with_ood = WindowDataset(act_file, obs_keys=["actor_points"], split=None, include_ood=True)
+    assert {d.paper_index for d in with_ood.demos} == {3, 4, 8}
+    only = WindowDataset(act_file, obs_keys=["actor_points"], split=None, tasks={"act": [4]})
+    assert {d.paper_index for d in only.demos} == {4}
+
+
+def test_masks_split_train_and_valid(act_file: Path) -> None:
+    train = WindowDataset(act_file, obs_keys=["actor_points"], split="train", include_ood=True)
+    valid = WindowDataset(act_file, obs_keys=["actor_points"], split="valid", include_ood=True)
+    assert not {d.name for d in train.demos} & {d.name for d in valid.demos}
+    assert len(train.demos) + len(valid.demos) == 15
+    with pytest.raises(DatasetFormatError, match="mask/test"):
+        WindowDataset(act_file, obs_keys=["actor_points"], split="test")
+
+
+def test_samples_carry_both_task_numbers_and_the_subtask(act_file: Path) -> None:
+    ds = WindowDataset(act_file, obs_keys=["actor_points"], start_keys=["patient_points"],
+                       split=None)
+    sample = ds[0]
+    task = sample["task"]
+    assert (task["paper_index"], task["code_id"]) == (3, 5)  # Act paper 3 is code 5
+    assert task["action"] == "rotate" and task["has_target"] is False
+    assert sample["start"]["patient_points"].shape == (32, 3)
+    assert "rotate" in ds.vocabulary() and "Rotate the stove knob right." in ds.vocabulary()
+    summary = ds.summary()
+    assert summary["demos_per_task"] == {"act:3 (code:5)": 5, "act:4 (code:7)": 5}
+
+
+def test_lazy_keys_read_the_same_frames(act_file: Path) -> None:
+    eager = WindowDataset(act_file, obs_keys=["patient_points"], n_obs=3, split=None)
+    lazy = WindowDataset(act_file, obs_keys=["patient_points"], n_obs=3, split=None,
+                         lazy_keys=["patient_points"])
+    for item in (0, 7, len(eager) - 1):
+        np.testing.assert_array_equal(eager[item]["obs"]["patient_points"],
+                                      lazy[item]["obs"]["patient_points"])
+
+
+def test_missing_key_and_missing_file_name_the_fix(act_file: Path, tmp_path: Path) -> None:
+    with pytest.raises(DatasetFormatError, match="obs/rgb"):
+        WindowDataset(act_file, obs_keys=["rgb"], split=None)
+    with pytest.raises(FileNotFoundError, match="comani generate"):
+        WindowDataset(tmp_path / "nope.hdf5", obs_keys=["actor_points"])
+
+
+def test_fingerprint_changes_with_the_data(act_file: Path, tmp_path: Path) -> None:
+    ds = WindowDataset(act_file, obs_keys=["actor_points"], split=None)
+    again = WindowDataset(act_file, obs_keys=["actor_points"], split=None)
+    assert ds.fingerprint() == again.fingerprint()
+    copy = tmp_path / "copy.hdf5"
+    copy.write_bytes(act_file.read_bytes())
+    with h5py.File(copy, "r+") as f:
+        f[f"data/{ds.demos[0].name}/actions"][0, 0] += 0.01
+    assert WindowDataset(copy, obs_keys=["actor_points"], split=None).fingerprint() \
+        != ds.fingerprint()
+
+
+# -- normalisation -------------------------------------------------------------------------
+
+@pytest.mark.parametrize("mode", ["meanstd", "minmax", "scale", "identity"])
+def test_normalizer_round_trip(mode: str) -> None:
+    values = np.random.default_rng(0).normal([1.0, -2.0, 5.0], [0.1, 2.0, 0.5], (500, 3))
+    norm = Normalizer()
+    norm.fit("x", values, mode=mode)
+    restored = Normalizer.from_state_dict(json.loads(json.dumps(norm.state_dict())))
+    scaled = restored.normalize("x", values)
+    np.testing.assert_allclose(restored.unnormalize("x", scaled), values, atol=1e-5)
+    torch_scaled = restored.normalize("x", torch.as_tensor(values, dtype=torch.float32))
+    np.testing.assert_allclose(torch_scaled.numpy(), scaled, atol=1e-4)
+    if mode == "meanstd":
+        np.testing.assert_allclose(scaled.std(0), 1.0, atol=1e-3)
+    if mode == "minmax":
+        assert scaled.min() >= -1 - 1e-6 and scaled.max() <= 1 + 1e-6
+    if mode == "scale":  # one spread for all axes: shapes are kept
+        stats = restored.stats["x"]
+        assert np.unique(stats.spread).size == 1
+
+
+def test_constant_feature_does_not_blow_up() -> None:
+    stats = FeatureStats.fit(np.ones((10, 2)), "meanstd")
+    assert np.all(np.isfinite(stats.normalize(np.ones((3, 2)))))
+    with pytest.raises(KeyError, match="fit them first"):
+        Normalizer().normalize("missing", np.zeros(3))
+
+
+# -- the loop ------------------------------------------------------------------------------
+
+class Regression(nn.Module):
+    """y = A x: the loop should fit it; exposes compute_loss like every CoMani model."""
+
+    code_version = 1
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.linear = nn.Linear(4, 2)
+
+    def compute_loss(self, batch: dict) -> tuple[torch.Tensor, dict[str, float]]:
+        loss = nn.functional.mse_loss(self.linear(batch["x"]), batch["y"])
+        return loss, {"mse": loss.item()}
+
+
+class Pairs(torch.utils.data.Dataset):
+    def __init__(self, n: int = 64, seed: int = 0) -> None:
+        gen = torch.Generator().manual_seed(seed)
+        self.x = torch.randn(n, 4, generator=gen)
+        self.y = self.x @ torch.tensor([[1.0, -2.0], [0.5, 0.0], [0.0, 3.0], [1.0, 1.0]])
+
+    def __len__(self) -> int:
+        return len(self.x)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        return {"x": self.x[i], "y": self.y[i]}
+
+
+def _run(out: Path, steps: int, **cfg_kw: object) -> object:
+    cfg = TrainConfig(steps=steps, batch_size=16, lr=0.1, warmup_steps=0, save_every=10,
+                      log_every=5, **cfg_kw)
+    return train_loop(Regression(), Pairs(), cfg, out, policy="toy", config={"width": 4},
+                      dataset_hash="abc", extra={"note": "hello"})
+
+
+def test_loop_fits_and_checkpoints(tmp_path: Path) -> None:
+    result = _run(tmp_path, 60)
+    losses = [r["loss"] for r in result.history]
+    assert losses[-1] < 0.05 * losses[0]
+    state = load_checkpoint(result.checkpoint, policy="toy")
+    assert state["step"] == 60 and state["dataset_hash"] == "abc"
+    assert state["config"] == {"width": 4} and state["extra"] == {"note": "hello"}
+    assert "Regression-v1" in state["code_version"]
+    assert len(list((tmp_path / "checkpoints").glob("step_*.pt"))) == 3  # keep_last
+    lines = (tmp_path / "metrics.jsonl").read_text().splitlines()
+    assert json.loads(lines[-1])["step"] == 60
+
+
+def test_resume_continues_from_the_latest_checkpoint(tmp_path: Path) -> None:
+    _run(tmp_path, 20)
+    assert latest_checkpoint(tmp_path).name == "step_000020.pt"
+    result = _run(tmp_path, 40)
+    assert result.step == 40
+    assert result.history[0]["step"] == 25  # nothing before step 20 was redone
+    finished = _run(tmp_path, 40)  # already done: returns the checkpoint without training
+    assert finished.history == [] and finished.checkpoint == result.checkpoint
+    cfg = TrainConfig(steps=10, batch_size=16, lr=0.1, warmup_steps=0, save_every=10)
+    restarted = train_loop(Regression(), Pairs(), cfg, tmp_path, policy="toy",
+                           config={"width": 4}, dataset_hash="abc", resume=False)
+    assert restarted.history[0]["step"] == 10  # trained from step 0 again (one log at 10)
+    assert latest_checkpoint(tmp_path).name == "step_000010.pt"  # the old step 40 is gone
+
+
+def test_resume_refuses_another_config_or_dataset(tmp_path: Path) -> None:
+    _run(tmp_path, 10)
+    cfg = TrainConfig(steps=20, batch_size=16, lr=0.1, warmup_steps=0, save_every=10)
+    with pytest.raises(CheckpointMismatchError, match=r"(?s)config.width.*--no-resume"):
+        train_loop(Regression(), Pairs(), cfg, tmp_path, policy="toy", config={"width": 8},
+                   dataset_hash="abc")
+    with pytest.raises(CheckpointMismatchError, match="dataset hash"):
+        train_loop(Regression(), Pairs(), cfg, tmp_path, policy="toy", config={"width": 4},
+                   dataset_hash="zzz")
+    with pytest.raises(CheckpointMismatchError, match=r"train_config\.lr"):
+        train_loop(Regression(), Pairs(), TrainConfig(steps=20, batch_size=16, lr=0.02,
+                                                      warmup_steps=0), tmp_path,
+                   policy="toy", config={"width": 4}, dataset_hash="abc")
+    with pytest.raises(CheckpointMismatchError, match="not 'other'"):
+        load_checkpoint(tmp_path, policy="other")
