@@ -32,7 +32,7 @@ app = typer.Typer(
 )
 
 #: Command modules, in the order ``--help`` lists them.
-COMMAND_MODULES = ("cli.tasks", "cli.sim", "cli.evaluate", "cli.table", "cli.train")
+COMMAND_MODULES = ("cli.tasks", "cli.sim", "cli.datagen", "cli.evaluate", "cli.table", "cli.train")
 
 
 def _version(value: bool) -> None:

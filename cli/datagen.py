@@ -1,0 +1,227 @@
+"""``comani generate`` (MimicGen demonstrations) and ``comani dataset info|verify``."""
+
+from __future__ import annotations
+
+import json
+from enum import Enum
+from pathlib import Path
+
+import typer
+
+
+class SuiteChoice(str, Enum):
+    mod = "mod"
+    act = "act"
+    seq = "seq"
+
+
+class SelectionChoice(str, Enum):
+    nearest = "nearest"
+    random = "random"
+
+
+def _fail(message: str) -> None:
+    typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(code=2)
+
+
+def _tasks_for(suite_name: str, tasks: str | None, include_ood: bool):
+    """Paper indices -> tasks; for Seq, sequence indices -> their atomic Mod subtasks."""
+    from comani.datagen.generate import default_tasks
+    from comani.tasks import PaperIndex, Split, Suite, get_task, parse_task_list
+
+    suite = Suite.parse(suite_name)
+    if tasks is None:
+        return suite, default_tasks(suite, include_ood)
+    chosen = parse_task_list(tasks, suite)
+    if suite is Suite.SEQ:
+        atomic = dict.fromkeys(s.atomic for seq in chosen for s in seq.subtasks if s.atomic)
+        mod = [get_task(Suite.MOD, PaperIndex(Suite.MOD, i.value)) for i in atomic]
+        return suite, tuple(t for t in mod if include_ood or t.split is Split.ID)
+    ood = [t.label for t in chosen if t.split is Split.OOD]
+    if ood and not include_ood:
+        raise ValueError(f"{', '.join(ood)} are OOD tasks (held out from training); pass "
+                         "--include-ood to generate them anyway")
+    return suite, chosen
+
+
+def generate(
+    suite: SuiteChoice = typer.Option(..., "--suite", "-s", help="Suite to generate for."),
+    tasks: str | None = typer.Option(
+        None, "--tasks", "-t",
+        help="Paper indices (Table I), e.g. '0,2,5-7' or 'code:3'; default: every ID task. "
+             "For seq: sequence indices, generating their atomic Mod subtasks."),
+    demos: int = typer.Option(50, "--demos", "-n", min=1, help="Successful demos per task."),
+    workers: int = typer.Option(2, "--workers", "-w", min=0,
+                                help="Worker processes (0: in this process)."),
+    out: Path | None = typer.Option(None, "--out", "-o",
+                                    help="Output HDF5 (default datasets/<suite>.hdf5)."),
+    include_ood: bool = typer.Option(False, "--include-ood",
+                                     help="Also generate OOD tasks (never trained on in the "
+                                          "paper)."),
+    obs: str = typer.Option("", "--obs", help="Extra observations: rgb,depth,scene_points."),
+    source: Path | None = typer.Option(
+        None, "--source", help="Source demos (robomimic-layout HDF5, e.g. teleoperation) "
+                               "instead of recording the scripted experts."),
+    num_sources: int = typer.Option(10, "--num-sources", min=1,
+                                    help="Expert source demos recorded per task."),
+    selection: SelectionChoice = typer.Option(SelectionChoice.nearest, "--selection",
+                                              help="Source selection per segment."),
+    seed: int = typer.Option(0, "--seed", help="Base seed of the generation scenes."),
+    max_attempts: int = typer.Option(30, "--max-attempts", min=1,
+                                     help="Attempts per demo before giving up on it."),
+    valid_fraction: float = typer.Option(0.0, "--valid-fraction", min=0.0, max=0.5,
+                                         help="Share of each task's demos in mask/valid."),
+    image_size: int = typer.Option(128, "--image-size", min=16),
+    points_every: int = typer.Option(
+        1, "--points-every", min=1,
+        help="Perceive entity points every K steps (default 1, as in evaluation); in between "
+             "they move rigidly with their object. 5 is ~1.7x faster overall."),
+    fresh: bool = typer.Option(False, "--fresh", help="Discard unfinished parts of --out."),
+) -> None:
+    """Generate demonstrations with MimicGen (resumable: rerun the same command after a crash)."""
+    from rich.console import Console
+
+    from comani.datagen.generate import FactorySpec, GenerationError, RunSettings, parts_dir
+    from comani.datagen.simgen import OPTIONAL_OBS_KEYS, config_from_dict
+
+    console = Console()
+    extra_obs = [k.strip() for k in obs.split(",") if k.strip()]
+    unknown = sorted(set(extra_obs) - set(OPTIONAL_OBS_KEYS))
+    if unknown:
+        _fail(f"unknown --obs {unknown}; choose from {', '.join(OPTIONAL_OBS_KEYS)}")
+    if source is not None and not source.exists():
+        _fail(f"--source {source} does not exist")
+    try:
+        suite_enum, task_list = _tasks_for(suite.value, tasks, include_ood)
+    except (ValueError, KeyError) as exc:
+        _fail(str(exc))
+    if not task_list:
+        _fail("no tasks selected (OOD tasks need --include-ood)")
+    out = out or Path("datasets") / f"{suite.value}.hdf5"
+    config = config_from_dict({"selection": selection.value}).to_dict()
+    kwargs = {"suite": suite.value, "parts": str(parts_dir(out)), "obs_keys": extra_obs,
+              "source_path": str(source) if source else None, "num_sources": num_sources,
+              "config": config, "image_size": image_size, "points_every": points_every}
+    identity = {"obs": sorted(extra_obs), "source": str(source) if source else "experts",
+                "num_sources": num_sources, "config": config, "image_size": image_size,
+                "points_every": points_every}
+    settings = RunSettings(suite=suite_enum, tasks=task_list, demos=demos, out=out,
+                           factory=FactorySpec("comani.datagen.simgen:MimicGenFactory", kwargs),
+                           workers=workers, seed=seed, max_attempts=max_attempts,
+                           valid_fraction=valid_fraction, identity=identity, fresh=fresh)
+    labels = ", ".join(f"{t.label} (code:{t.code_id.value})" for t in task_list)
+    console.print(f"generating {demos} demos x {len(task_list)} tasks -> {out}\n  {labels}")
+    try:
+        from comani.datagen.generate import run_generation
+
+        report = run_generation(settings, console)
+    except GenerationError as exc:
+        _fail(str(exc))
+    console.print(f"[green]{report.demos} demos in {report.out}[/] ({report.new_demos} new, "
+                  f"{report.wall_seconds:.0f} s); stats: {report.stats_path}")
+    if report.failed_slots:
+        _fail(f"some demos could not be generated within --max-attempts {max_attempts}: "
+              f"{report.failed_slots}; rerun to retry them, or raise --max-attempts")
+
+
+dataset_app = typer.Typer(help="Inspect and check generated datasets.", no_args_is_help=True)
+
+
+@dataset_app.command("info")
+def info(path: Path = typer.Argument(..., help="Dataset HDF5 file."),
+         as_json: bool = typer.Option(False, "--json", help="Print JSON instead of tables.")
+         ) -> None:
+    """Summarise a dataset: demos and lengths per task, observation keys, generation stats."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from comani.datagen.hdf5 import DatasetError, open_dataset, summarize
+    from comani.datagen.stats import stats_path
+
+    try:
+        with open_dataset(path) as ds:
+            rows = summarize(ds)
+            obs_shapes = {}
+            if ds.names:
+                first = ds.demo(ds.names[0])
+                obs_shapes = {k: list(v.shape[1:]) for k, v in first.obs.items()}
+            meta, total, names = ds.meta, ds.total, len(ds.names)
+    except DatasetError as exc:
+        _fail(str(exc))
+    stats_file = stats_path(path)
+    stats = json.loads(stats_file.read_text()) if stats_file.exists() else {}
+    rates = {(r["suite"], r["paper_index"]): r for r in stats.get("tasks", [])}
+    if as_json:
+        typer.echo(json.dumps({"path": str(path), "meta": meta, "demos": names, "total": total,
+                               "obs": obs_shapes, "tasks": [
+                                   {"suite": r.suite, "paper_index": r.paper_index,
+                                    "code_id": r.code_id, "instruction": r.instruction,
+                                    "demos": r.demos, "valid": r.valid,
+                                    "mean_length": r.mean_length} for r in rows]}, indent=2))
+        return
+    console = Console()
+    console.print(f"[bold]{path}[/]: {names} demos, {total} samples, suite "
+                  f"{meta.get('suite')}, format {meta.get('version')}, scenes "
+                  f"{meta.get('scene_set_version')}")
+    table = Table(title="per task (task = paper index; code ID labelled)", title_justify="left")
+    for column in ("task", "code", "instruction", "demos", "valid", "length mean [min-max]",
+                   "gen. success"):
+        table.add_column(column)
+    for r in rows:
+        rate = rates.get((r.suite, r.paper_index), {}).get("generation_success_rate")
+        table.add_row(f"{r.suite}:{r.paper_index}", f"code:{r.code_id}", r.instruction,
+                      str(r.demos), str(r.valid),
+                      f"{r.mean_length:.0f} [{min(r.lengths)}-{max(r.lengths)}]",
+                      f"{rate:.0%}" if rate is not None else "-")
+    console.print(table)
+    console.print("obs: " + ", ".join(f"{k}{tuple(v)}" for k, v in obs_shapes.items()))
+    if stats:
+        run = stats.get("last_run", {})
+        console.print(f"generation: {stats.get('successes')} / {stats.get('attempts')} attempts "
+                      f"kept; last run {run.get('new_demos')} demos in "
+                      f"{run.get('wall_seconds')} s on {run.get('workers')} workers "
+                      f"({run.get('demos_per_minute')} demos/min)")
+
+
+@dataset_app.command("verify")
+def verify(path: Path = typer.Argument(..., help="Dataset HDF5 file."),
+           limit: int | None = typer.Option(None, "--limit", help="Replay only the first N."),
+           ) -> None:
+    """Replay every demo from its stored initial state and check it with the ACSR checker."""
+    from rich.console import Console
+    from rich.progress import track
+
+    from comani.datagen.hdf5 import DatasetError, open_dataset
+    from comani.datagen.verify import ReplayChecker
+
+    console = Console()
+    try:
+        with open_dataset(path) as ds:
+            problems = ds.check()
+            for problem in problems:
+                console.print(f"[red]layout: {problem}")
+            checker = ReplayChecker.for_dataset(ds)
+            names = ds.names[:limit] if limit else ds.names
+            failures, drifts = [], []
+            for name in track(names, description="replaying", console=console):
+                result = checker.replay(ds.demo(name, ["object_poses"]))
+                drifts.append(result.drift)
+                if not result.success:
+                    failures.append((name, result.reason))
+            checker.close()
+    except DatasetError as exc:
+        _fail(str(exc))
+    for name, reason in failures:
+        console.print(f"[red]{name}: {reason}")
+    drift = max((d for d in drifts if d == d), default=float("nan"))  # ignore NaN
+    console.print(f"{len(names) - len(failures)}/{len(names)} demos replay to ACSR success; "
+                  f"largest object drift from the stored poses {1000 * drift:.2f} mm"
+                  + (f"; {len(problems)} layout problems" if problems else ""))
+    if failures or problems:
+        raise typer.Exit(code=1)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("generate")(generate)
+    app.add_typer(dataset_app, name="dataset")

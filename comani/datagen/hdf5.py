@@ -1,0 +1,365 @@
+"""CoMani datasets: robomimic's HDF5 layout plus CoMani metadata (see ``docs/datagen.md``).
+
+Everyone (the generator, ``comani dataset``, every trainer) reads and writes through this module,
+so the layout is defined once::
+
+    /data                 attrs env_args (JSON), total (samples), comani (JSON: version, suite,
+                          scene_set_version, ...)
+    /data/demo_<i>        attrs num_samples, model_file (MJCF), comani (JSON: task, subtask,
+                          init_index, source_demo, subtask_boundaries, seed, ...)
+        actions (T,7) float32, states (T,S) float64, rewards (T,), dones (T,), obs/<key> (T,...)
+    /mask/train, /mask/valid   demo names as bytes
+
+A writer fills a temporary file and renames it into place only when complete, so a file that
+exists under its final name was closed properly; a crash leaves at most a ``*.tmp`` file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from comani.tasks import SCENE_OBJECTS, Task
+
+#: Bumped whenever the layout changes incompatibly.
+FORMAT_VERSION = "1.0"
+
+#: Observation keys every demo carries, with the per-step shape (``None`` = any size).
+REQUIRED_OBS: dict[str, tuple[int, ...]] = {
+    "eef_pos": (3,),
+    "eef_quat": (4,),
+    "gripper_opening": (1,),
+    "joint_pos": (7,),
+    "object_poses": (6, 7),
+    "knob_angle": (1,),
+    "actor_points": (6, 3),
+    "patient_points": (32, 3),
+    "target_points": (32, 3),
+    "cam_extrinsics": (4, 4),
+    "progress": (),
+}
+#: Row order of ``obs/object_poses`` (also written to the file's ``comani`` attribute).
+OBJECT_NAMES = tuple(e.value for e in SCENE_OBJECTS)
+#: Observation keys written only when asked for (they are large).
+OPTIONAL_OBS = ("rgb", "depth", "scene_points")
+#: Keys of each demo's ``comani`` attribute.
+DEMO_META_KEYS = ("suite", "paper_index", "code_id", "instruction", "subtask", "init_index",
+                  "source_demo", "subtask_boundaries", "seed")
+_COMPRESSED = {"rgb", "depth", "scene_points"}
+
+
+class DatasetError(ValueError):
+    """A dataset file that cannot be read, or that breaks the layout; says which file and why."""
+
+
+@dataclass
+class Demo:
+    """One demonstration in memory, exactly as stored."""
+
+    actions: np.ndarray  # (T, 7)
+    states: np.ndarray  # (T, S)
+    obs: dict[str, np.ndarray]
+    meta: dict[str, Any]  # the demo's ``comani`` attribute
+    model_file: str = ""
+    rewards: np.ndarray | None = None
+    dones: np.ndarray | None = None
+    name: str = ""
+
+    @property
+    def num_samples(self) -> int:
+        return len(self.actions)
+
+    def __post_init__(self) -> None:
+        n = len(self.actions)
+        if self.rewards is None:
+            self.rewards = np.zeros(n)
+            if n:
+                self.rewards[-1] = 1.0
+        if self.dones is None:
+            self.dones = np.zeros(n, dtype=np.int64)
+            if n:
+                self.dones[-1] = 1
+
+
+def demo_meta(task: Task, *, init_index: int, source_demo: str, subtask_boundaries: Sequence[int],
+              seed: int, **extra: Any) -> dict[str, Any]:
+    """A demo's ``comani`` attribute for an atomic task (both the paper index and code ID)."""
+    (subtask,) = task.subtasks
+    meta: dict[str, Any] = {
+        "suite": task.suite.value,
+        "paper_index": task.paper_index.value,
+        "code_id": task.code_id.value,
+        "instruction": task.instruction,
+        "subtask": {k: subtask.to_dict()[k] for k in ("action", "modifier", "patient", "target")},
+        "init_index": int(init_index),
+        "source_demo": source_demo,
+        "subtask_boundaries": [int(b) for b in subtask_boundaries],
+        "seed": int(seed),
+    }
+    meta.update(extra)
+    return meta
+
+
+def progress_labels(length: int) -> np.ndarray:
+    """Subtask progress in [0, 1], linear in time (0 at the first step, 1 at the last)."""
+    if length <= 1:
+        return np.ones(length, dtype=np.float32)
+    return np.linspace(0.0, 1.0, length, dtype=np.float32)
+
+
+def check_demo(demo: Demo, where: str = "demo") -> None:
+    """Raise :class:`DatasetError` if ``demo`` does not fit the layout."""
+    n = demo.num_samples
+    problems = []
+    if n == 0:
+        problems.append("has no steps")
+    if demo.actions.ndim != 2 or demo.actions.shape[1] != 7:
+        problems.append(f"actions have shape {demo.actions.shape}, expected (T, 7)")
+    if demo.states.ndim != 2 or len(demo.states) != n:
+        problems.append(f"states have shape {demo.states.shape}, expected ({n}, S)")
+    for key, shape in REQUIRED_OBS.items():
+        if key not in demo.obs:
+            problems.append(f"obs/{key} is missing")
+        elif demo.obs[key].shape != (n, *shape):
+            problems.append(f"obs/{key} has shape {demo.obs[key].shape}, expected {(n, *shape)}")
+    for key, value in demo.obs.items():
+        if key not in REQUIRED_OBS and len(value) != n:
+            problems.append(f"obs/{key} has {len(value)} steps, expected {n}")
+    missing = [k for k in DEMO_META_KEYS if k not in demo.meta]
+    if missing:
+        problems.append(f"comani attrs lack {missing}")
+    if problems:
+        raise DatasetError(f"{where}: " + "; ".join(problems))
+
+
+class DatasetWriter:
+    """Writes demos into ``path`` atomically (temporary file, renamed on a clean close)."""
+
+    def __init__(self, path: str | os.PathLike, *, env_args: Mapping[str, Any], suite: str,
+                 scene_set_version: str, extra_meta: Mapping[str, Any] | None = None) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
+        self._file = h5py.File(self._tmp, "w")
+        self._data = self._file.create_group("data")
+        self._data.attrs["env_args"] = json.dumps(dict(env_args))
+        meta = {"version": FORMAT_VERSION, "suite": suite, "scene_set_version": scene_set_version,
+                "object_names": list(OBJECT_NAMES)}
+        meta.update(extra_meta or {})
+        self._data.attrs["comani"] = json.dumps(meta)
+        self._total = 0
+        self._names: list[str] = []
+        self._valid: list[str] = []
+
+    def add(self, demo: Demo, *, valid: bool = False) -> str:
+        """Append one demo; returns its name (``demo_<i>``, numbered in insertion order)."""
+        name = f"demo_{len(self._names)}"
+        check_demo(demo, f"{self.path}:{name}")
+        group = self._data.create_group(name)
+        group.attrs["num_samples"] = demo.num_samples
+        group.attrs["model_file"] = demo.model_file
+        group.attrs["comani"] = json.dumps(demo.meta)
+        group.create_dataset("actions", data=np.asarray(demo.actions, dtype=np.float32))
+        group.create_dataset("states", data=np.asarray(demo.states, dtype=np.float64))
+        group.create_dataset("rewards", data=np.asarray(demo.rewards, dtype=np.float64))
+        group.create_dataset("dones", data=np.asarray(demo.dones, dtype=np.int64))
+        obs = group.create_group("obs")
+        for key, value in demo.obs.items():
+            obs.create_dataset(key, data=_stored(key, value),
+                               compression="lzf" if key in _COMPRESSED else None)
+        self._total += demo.num_samples
+        self._names.append(name)
+        if valid:
+            self._valid.append(name)
+        return name
+
+    def close(self) -> Path:
+        """Write the totals and masks, then move the file into place."""
+        self._data.attrs["total"] = self._total
+        masks = self._file.create_group("mask")
+        train = [n for n in self._names if n not in set(self._valid)]
+        masks.create_dataset("train", data=np.array(train, dtype="S"))
+        masks.create_dataset("valid", data=np.array(self._valid, dtype="S"))
+        self._file.flush()
+        self._file.close()
+        os.replace(self._tmp, self.path)
+        return self.path
+
+    def abort(self) -> None:
+        """Drop the half-written file (the final path is left as it was)."""
+        try:
+            self._file.close()
+        finally:
+            self._tmp.unlink(missing_ok=True)
+
+    def __enter__(self) -> DatasetWriter:
+        return self
+
+    def __exit__(self, exc_type: object, *_: object) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+
+def _stored(key: str, value: np.ndarray) -> np.ndarray:
+    """Observations are stored as float32 (images as uint8): half the size, ample precision."""
+    value = np.asarray(value)
+    if key == "rgb":
+        return value.astype(np.uint8)
+    return value.astype(np.float32) if value.dtype.kind == "f" else value
+
+
+def _demo_sort_key(name: str) -> tuple[int, str]:
+    tail = name.rpartition("_")[2]
+    return (int(tail), name) if tail.isdigit() else (1 << 62, name)
+
+
+class Dataset:
+    """Read access to a CoMani HDF5 file, with errors that name the file and the fix."""
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+        if not self.path.exists():
+            raise DatasetError(f"{self.path}: no such dataset file; create it with "
+                               "`comani generate --suite SUITE --out PATH`")
+        try:
+            self._file = h5py.File(self.path, "r")
+        except OSError as exc:
+            raise DatasetError(
+                f"{self.path} is not a readable HDF5 file ({exc}); it is probably truncated or "
+                "corrupt: delete it and rerun `comani generate` with the same --out (finished "
+                "demos are kept in its .parts folder and are merged again)"
+            ) from exc
+        if "data" not in self._file:
+            self.close()
+            raise DatasetError(f"{self.path} has no /data group: not a robomimic-layout dataset")
+        data = self._file["data"]
+        try:
+            self.env_args: dict[str, Any] = json.loads(data.attrs.get("env_args", "{}"))
+            self.meta: dict[str, Any] = json.loads(data.attrs.get("comani", "{}"))
+        except json.JSONDecodeError as exc:
+            self.close()
+            raise DatasetError(f"{self.path}: /data attrs are not valid JSON ({exc})") from exc
+        self.names: list[str] = sorted((k for k in data if k.startswith("demo")),
+                                       key=_demo_sort_key)
+
+    @property
+    def total(self) -> int:
+        return int(self._file["data"].attrs.get("total", 0))
+
+    def mask(self, name: str) -> list[str]:
+        """Names in a filter key (``train``/``valid``); empty when the file has none."""
+        if "mask" not in self._file or name not in self._file["mask"]:
+            return []
+        names = self._file["mask"][name][()]
+        return [n.decode() if isinstance(n, bytes) else str(n) for n in names]
+
+    def demo_meta(self, name: str) -> dict[str, Any]:
+        return json.loads(self._group(name).attrs.get("comani", "{}"))
+
+    def num_samples(self, name: str) -> int:
+        return int(self._group(name).attrs["num_samples"])
+
+    def demo(self, name: str, obs_keys: Sequence[str] | None = None) -> Demo:
+        """Load one demo (all observation keys, or only ``obs_keys``)."""
+        group = self._group(name)
+        try:
+            obs_group = group["obs"]
+            keys = list(obs_group) if obs_keys is None else list(obs_keys)
+            obs = {k: obs_group[k][()] for k in keys}
+            return Demo(actions=group["actions"][()], states=group["states"][()], obs=obs,
+                        meta=json.loads(group.attrs.get("comani", "{}")),
+                        model_file=str(group.attrs.get("model_file", "")),
+                        rewards=group["rewards"][()], dones=group["dones"][()], name=name)
+        except (KeyError, OSError) as exc:
+            raise DatasetError(f"{self.path}:{name} cannot be read ({exc}); the file is damaged "
+                               "or was written by another tool; `comani dataset verify` checks "
+                               "every demo") from exc
+
+    def demos(self, obs_keys: Sequence[str] | None = None) -> Iterator[Demo]:
+        for name in self.names:
+            yield self.demo(name, obs_keys)
+
+    def check(self) -> list[str]:
+        """Every layout problem in the file (empty when it conforms)."""
+        problems = []
+        for key in ("env_args", "total", "comani"):
+            if key not in self._file["data"].attrs:
+                problems.append(f"/data lacks attribute {key}")
+        total = 0
+        for name in self.names:
+            try:
+                demo = self.demo(name)
+                check_demo(demo, name)
+                if self.num_samples(name) != demo.num_samples:
+                    problems.append(f"{name}: num_samples {self.num_samples(name)} != "
+                                    f"{demo.num_samples} actions")
+                total += demo.num_samples
+            except DatasetError as exc:
+                problems.append(str(exc))
+        if "total" in self._file["data"].attrs and total != self.total:
+            problems.append(f"/data total {self.total} != sum of num_samples {total}")
+        listed = set(self.mask("train")) | set(self.mask("valid"))
+        if listed - set(self.names):
+            problems.append(f"masks name missing demos {sorted(listed - set(self.names))}")
+        return problems
+
+    def _group(self, name: str) -> h5py.Group:
+        try:
+            return self._file["data"][name]
+        except KeyError:
+            raise DatasetError(f"{self.path} has no demo {name!r}; it holds "
+                               f"{len(self.names)} demos (demo_0..)") from None
+
+    def close(self) -> None:
+        self._file.close()
+
+    def __enter__(self) -> Dataset:
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        self.close()
+
+
+def open_dataset(path: str | os.PathLike) -> Dataset:
+    return Dataset(path)
+
+
+@dataclass
+class TaskSummary:
+    """What ``comani dataset info`` prints per task."""
+
+    suite: str
+    paper_index: int
+    code_id: int
+    instruction: str
+    demos: int = 0
+    lengths: list[int] = field(default_factory=list)
+    valid: int = 0
+
+    @property
+    def mean_length(self) -> float:
+        return float(np.mean(self.lengths)) if self.lengths else 0.0
+
+
+def summarize(dataset: Dataset) -> list[TaskSummary]:
+    """Per-task demo counts and lengths, in (suite, paper index) order."""
+    valid = set(dataset.mask("valid"))
+    rows: dict[tuple[str, int], TaskSummary] = {}
+    for name in dataset.names:
+        meta = dataset.demo_meta(name)
+        key = (meta.get("suite", "?"), int(meta.get("paper_index", -1)))
+        row = rows.setdefault(key, TaskSummary(key[0], key[1], int(meta.get("code_id", -1)),
+                                               str(meta.get("instruction", ""))))
+        row.demos += 1
+        row.lengths.append(dataset.num_samples(name))
+        row.valid += name in valid
+    return [rows[k] for k in sorted(rows)]
