@@ -1,0 +1,3 @@
+"""The baselines of the paper's comparison (DP3, Point Policy, ACT, Diffusion Policy), each
+behind :mod:`comani.protocol` and trained by :mod:`policies.common.training`. See
+``docs/baselines.md`` for how each is adapted to CoMani."""
