@@ -1,0 +1,232 @@
+"""Goal predicates: does one world state satisfy a subtask's goal?
+
+Pure functions of :class:`~comani.sim.state.WorldState` plus the static collision boxes
+(:class:`~comani.sim.state.EntityGeometry`), so they run on hand-made states in tests and on stored
+episodes without MuJoCo. Every answer is a :class:`Verdict` that says *which* condition failed and
+carries the measured numbers, because "failed" alone cannot be debugged from a results table.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from comani.checkers.thresholds import THRESHOLDS, Thresholds
+from comani.sim.keypoints import quat_to_matrix
+from comani.sim.state import TABLE, EntityGeometry, Pose, WorldState
+from comani.tasks.registry import Subtask
+from comani.tasks.vocabulary import Action, Entity, Modifier
+
+GRIPPER = str(Entity.GRIPPER)
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """A judged condition: the outcome, the reason (the failing condition when not ok) and the
+    measured values it was decided on."""
+
+    ok: bool
+    reason: str
+    values: dict[str, float] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, object]:
+        return {"ok": self.ok, "reason": self.reason,
+                "values": {k: round(float(v), 5) for k, v in self.values.items()}}
+
+
+# ------------------------------------------------------------------------------------------------
+# Geometry helpers
+# ------------------------------------------------------------------------------------------------
+
+_CORNER_SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+
+
+def box_corners(pose: Pose, geom: EntityGeometry) -> np.ndarray:
+    """(8, 3) world corners of an entity's collision box."""
+    local = geom.center + _CORNER_SIGNS * geom.half_extents
+    return local @ quat_to_matrix(pose.quat).T + pose.pos
+
+
+def box_center(pose: Pose, geom: EntityGeometry) -> np.ndarray:
+    """World position of the collision box's centre (not the body origin, which can be offset)."""
+    return quat_to_matrix(pose.quat) @ geom.center + pose.pos
+
+
+def relative_rotation(initial: Pose, current: Pose) -> np.ndarray:
+    """World-frame rotation that takes the initial orientation to the current one."""
+    return quat_to_matrix(current.quat) @ quat_to_matrix(initial.quat).T
+
+
+def signed_yaw(initial: Pose, current: Pose) -> float:
+    """Twist of the relative rotation about world +z (swing-twist split), in (-pi, pi]; positive
+    is counter-clockwise seen from above. Robust to a small tilt, unlike Euler angles."""
+    r = relative_rotation(initial, current)
+    yaw = 2.0 * math.atan2(r[1, 0] - r[0, 1], 1.0 + np.trace(r))
+    return math.remainder(yaw, 2.0 * math.pi)
+
+
+def tilt(initial: Pose, current: Pose) -> float:
+    """Angle between the body axis that was vertical at the start and world +z now."""
+    r = relative_rotation(initial, current)
+    return math.acos(float(np.clip(r[2, 2], -1.0, 1.0)))
+
+
+def _require(geometry: Mapping[Entity, EntityGeometry], state: WorldState, *entities: Entity
+             ) -> None:
+    for entity in entities:
+        if entity not in geometry:
+            raise KeyError(f"no collision geometry for {entity.value}; pass env.geometry, "
+                           f"which has {sorted(e.value for e in geometry)}")
+        if entity not in state.poses:
+            raise KeyError(f"world state has no pose for {entity.value}; it has "
+                           f"{sorted(e.value for e in state.poses)}")
+
+
+def _at_rest(entity: Entity, state: WorldState, previous: WorldState | None,
+             th: Thresholds) -> float | None:
+    """Speed of the entity between the previous and this step (None when there is no previous)."""
+    if previous is None or entity not in previous.poses:
+        return None
+    steps = max(state.step - previous.step, 1)
+    delta = np.linalg.norm(state.poses[entity].pos - previous.poses[entity].pos)
+    return float(delta / (steps * th.control_dt))
+
+
+def _released_and_resting(patient: Entity, state: WorldState, previous: WorldState | None,
+                          th: Thresholds, values: dict[str, float]) -> str | None:
+    """The shared tail of the placement goals; returns the failing condition, or None."""
+    if state.touching(patient, GRIPPER):
+        return f"{patient.phrase} is still held by the gripper"
+    speed = _at_rest(patient, state, previous, th)
+    if speed is not None:
+        values["speed"] = speed
+        if speed > th.rest_max_speed:
+            return (f"{patient.phrase} is still moving ({speed:.3f} m/s > "
+                    f"{th.rest_max_speed} m/s)")
+    return None
+
+
+# ------------------------------------------------------------------------------------------------
+# The predicates
+# ------------------------------------------------------------------------------------------------
+
+def on(patient: Entity, target: Entity, state: WorldState,
+       geometry: Mapping[Entity, EntityGeometry], previous: WorldState | None = None,
+       th: Thresholds = THRESHOLDS) -> Verdict:
+    """The patient rests on the target's top surface: its bottom near the target's top, its centre
+    over the target's top footprint, touching it, released and at rest."""
+    _require(geometry, state, patient, target)
+    p_pose, t_pose = state.poses[patient], state.poses[target]
+    p_geom, t_geom = geometry[patient], geometry[target]
+    bottom = float(box_corners(p_pose, p_geom)[:, 2].min())
+    top = float(box_corners(t_pose, t_geom)[:, 2].max())
+    centre = box_center(p_pose, p_geom)
+    # The patient's centre in the target's body frame, relative to the target box's centre.
+    local = quat_to_matrix(t_pose.quat).T @ (centre - t_pose.pos) - t_geom.center
+    slack = t_geom.half_extents[:2] - th.on_footprint_inset - np.abs(local[:2])
+    values = {"gap": bottom - top, "footprint_slack": float(slack.min()),
+              "local_x": float(local[0]), "local_y": float(local[1])}
+    gap = values["gap"]
+    if gap > th.on_max_gap_above:
+        return Verdict(False, f"{patient.phrase} is {gap:.3f} m above the {target.phrase} top "
+                              f"(max {th.on_max_gap_above})", values)
+    if gap < -th.on_max_sink:
+        return Verdict(False, f"{patient.phrase} bottom is {-gap:.3f} m below the "
+                              f"{target.phrase} top (max {th.on_max_sink}): beside it, not on it",
+                       values)
+    if slack.min() < 0:
+        return Verdict(False, f"{patient.phrase} centre is {-slack.min():.3f} m outside the "
+                              f"{target.phrase} top footprint", values)
+    if not state.touching(patient, target):
+        return Verdict(False, f"{patient.phrase} is not in contact with the {target.phrase}",
+                       values)
+    failure = _released_and_resting(patient, state, previous, th, values)
+    if failure:
+        return Verdict(False, failure, values)
+    return Verdict(True, f"{patient.phrase} rests on the {target.phrase}", values)
+
+
+def right_of(patient: Entity, target: Entity, state: WorldState,
+             geometry: Mapping[Entity, EntityGeometry], previous: WorldState | None = None,
+             th: Thresholds = THRESHOLDS) -> Verdict:
+    """The patient rests on the table to the right (-y) of the target: its centre beyond the
+    target's right edge by a margin but within a maximum distance, roughly level in x, touching
+    the table, released and at rest."""
+    _require(geometry, state, patient, target)
+    centre = box_center(state.poses[patient], geometry[patient])
+    t_corners = box_corners(state.poses[target], geometry[target])
+    right_edge = float(t_corners[:, 1].min())  # right = -y: the smallest y of the target
+    x_lo, x_hi = float(t_corners[:, 0].min()), float(t_corners[:, 0].max())
+    beyond = right_edge - float(centre[1])
+    x_out = max(x_lo - float(centre[0]), float(centre[0]) - x_hi, 0.0)
+    values = {"beyond_right_edge": beyond, "x_outside_target": x_out}
+    if beyond < th.right_min_margin:
+        side = "left of" if beyond < 0 else "not far enough right of"
+        return Verdict(False, f"{patient.phrase} centre is {side} the {target.phrase}'s right "
+                              f"edge ({beyond:+.3f} m, need >= {th.right_min_margin})", values)
+    if beyond > th.right_max_distance:
+        return Verdict(False, f"{patient.phrase} is {beyond:.3f} m right of the {target.phrase} "
+                              f"(max {th.right_max_distance}): too far to be beside it", values)
+    if x_out > th.right_x_slack:
+        return Verdict(False, f"{patient.phrase} is {x_out:.3f} m in front of/behind the "
+                              f"{target.phrase} (max {th.right_x_slack}): not level with it",
+                       values)
+    if not state.touching(patient, TABLE):
+        return Verdict(False, f"{patient.phrase} is not resting on the table", values)
+    failure = _released_and_resting(patient, state, previous, th, values)
+    if failure:
+        return Verdict(False, failure, values)
+    return Verdict(True, f"{patient.phrase} rests right of the {target.phrase}", values)
+
+
+def knob_turned_right(state: WorldState, th: Thresholds = THRESHOLDS) -> Verdict:
+    """The stove knob's hinge is at or past the threshold (positive = CCW about +z)."""
+    angle = float(state.knob_angle)
+    values = {"knob_angle": angle}
+    if angle >= th.knob_min_angle:
+        return Verdict(True, f"knob at {angle:.2f} rad >= {th.knob_min_angle}", values)
+    way = " (turned the wrong way)" if angle < 0 else ""
+    return Verdict(False, f"knob at {angle:+.2f} rad, needs >= {th.knob_min_angle}{way}", values)
+
+
+def object_turned_right(patient: Entity, state: WorldState, initial: WorldState,
+                        th: Thresholds = THRESHOLDS) -> Verdict:
+    """The object's reset-relative signed yaw is at least the threshold (CCW about +z from
+    above) and it is not tilted beyond the maximum."""
+    yaw = signed_yaw(initial.poses[patient], state.poses[patient])
+    tipped = tilt(initial.poses[patient], state.poses[patient])
+    values = {"yaw": yaw, "tilt": tipped}
+    if tipped > th.rotate_max_tilt:
+        return Verdict(False, f"{patient.phrase} tilted {math.degrees(tipped):.1f} deg "
+                              f"(max {math.degrees(th.rotate_max_tilt):.0f})", values)
+    if yaw < th.rotate_min_yaw:
+        way = " (turned the wrong way)" if yaw < 0 else ""
+        return Verdict(False, f"{patient.phrase} yaw {yaw:+.2f} rad, needs >= "
+                              f"{th.rotate_min_yaw}{way}", values)
+    return Verdict(True, f"{patient.phrase} turned {yaw:.2f} rad counter-clockwise", values)
+
+
+def goal_satisfied(subtask: Subtask, state: WorldState,
+                   geometry: Mapping[Entity, EntityGeometry], initial: WorldState | None = None,
+                   previous: WorldState | None = None, th: Thresholds = THRESHOLDS) -> Verdict:
+    """The one entry point: does ``state`` satisfy ``subtask``'s goal?
+
+    ``initial`` (the subtask's first state) is needed for rotating an object, whose goal is
+    relative to where it started; ``previous`` (the step before) enables the at-rest check of the
+    placement goals, which is skipped without it.
+    """
+    if subtask.action is Action.ROTATE:
+        if subtask.modifier is not Modifier.RIGHT:
+            raise ValueError(f"rotate supports only 'right', got {subtask.modifier.value}")
+        if subtask.patient is Entity.STOVE_KNOB:
+            return knob_turned_right(state, th)
+        if initial is None:
+            raise ValueError(f"rotating the {subtask.patient.phrase} is judged against its "
+                             "reset pose: pass initial=<the subtask's first WorldState>")
+        return object_turned_right(subtask.patient, state, initial, th)
+    assert subtask.target is not None  # guaranteed by Subtask for put/sweep
+    relation = on if subtask.modifier is Modifier.ON else right_of
+    return relation(subtask.patient, subtask.target, state, geometry, previous, th)

@@ -1,0 +1,22 @@
+"""Scripted experts (the ``scripted`` policy): privileged-state solvers for every atomic subtask,
+used as the reference upper bound and as MimicGen-style source demonstrations."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from comani.experts.scripted import ENTITY_BOXES, ScriptedExpert, Segment
+
+
+def make_policy(checkpoint: str | None = None, variant: str | None = None,
+                **kwargs: Any) -> ScriptedExpert:
+    """The policy-registry factory. The expert has no checkpoint or variants; ``chunk_size`` is
+    the only option."""
+    if checkpoint is not None:
+        raise ValueError("the scripted expert takes no checkpoint (it reads privileged state)")
+    if variant not in (None, "default"):
+        raise ValueError(f"the scripted expert has no variant {variant!r}")
+    return ScriptedExpert(**kwargs)
+
+
+__all__ = ["ENTITY_BOXES", "ScriptedExpert", "Segment", "make_policy"]

@@ -1,0 +1,120 @@
+"""Scripted experts: their geometry helpers (no simulator), and end to end in the simulator."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from comani.experts import ENTITY_BOXES, make_policy
+from comani.experts.motion import TOP_DOWN, release_and_lift, top_down
+from comani.experts.scripted import _clearance, _grip_heading, _push_path
+from comani.protocol import validate_output
+from comani.sim.state import Pose
+from comani.tasks import Entity, Suite, parse_task_ref
+
+UPRIGHT = np.array([1.0, 0.0, 0.0, 0.0])
+
+
+def test_make_policy_rejects_what_it_cannot_use() -> None:
+    with pytest.raises(ValueError, match="no checkpoint"):
+        make_policy(checkpoint="model.pt")
+    with pytest.raises(ValueError, match="no variant"):
+        make_policy(variant="fast")
+    assert make_policy().observation_keys == frozenset()
+
+
+def test_grip_heading_opens_the_fingers_along_the_axis() -> None:
+    for axis in (np.array([1.0, 0.0]), np.array([0.6, 0.8]), np.array([0.0, -1.0])):
+        heading = _grip_heading(axis, reference=0.3)
+        opening = top_down(heading).as_matrix()[:2, 1]  # TCP y = finger-opening axis
+        assert abs(float(opening @ axis)) == pytest.approx(1.0, abs=1e-9)
+        assert abs(heading - 0.3) <= np.pi / 2 + 1e-9  # the nearer of the two symmetric ones
+
+
+def test_release_and_lift_opens_then_rises() -> None:
+    obs = {"eef_pos": np.array([0.1, 0.2, 0.9]), "eef_quat": TOP_DOWN.as_quat(scalar_first=True)}
+    actions = release_and_lift(obs, release_steps=3, lift_steps=4, lift_height=0.1)
+    assert actions.shape == (7, 7) and np.all(actions[:, 6] == -1.0)
+    assert np.allclose(actions[:3, :3], obs["eef_pos"])
+    assert actions[-1, 2] == pytest.approx(1.0)
+    assert np.allclose(actions[:, 3:6], TOP_DOWN.as_rotvec())
+
+
+def test_push_path_goes_around_an_obstacle() -> None:
+    poses = {e: Pose(np.array([5.0, 5.0, 0.8]), UPRIGHT) for e in ENTITY_BOXES}  # far away
+    poses[Entity.STOVE_KNOB] = Pose(np.array([0.0, 0.0, 0.8]), UPRIGHT)  # in the way
+    start, goal = np.array([-0.0, 0.25]), np.array([0.0, -0.25])
+    path = _push_path(start, goal, poses, Entity.BOWL)
+    assert len(path) >= 2 and np.allclose(path[-1], goal)
+    points = np.concatenate([np.linspace(a, b, 50) for a, b in zip([start, *path[:-1]], path,
+                                                                   strict=True)])
+    knob = poses[Entity.STOVE_KNOB]
+    assert min(_clearance(p, knob, ENTITY_BOXES[Entity.STOVE_KNOB]) for p in points) > 0.05
+
+
+# ------------------------------------------------------------------------------------------------
+# In the simulator
+# ------------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def act_env():
+    pytest.importorskip("robosuite")
+    from comani.sim import make_env
+
+    env = make_env(Suite.ACT)
+    yield env
+    env.close()
+
+
+@pytest.mark.sim
+def test_measured_boxes_match_the_model(act_env) -> None:
+    for entity, box in ENTITY_BOXES.items():
+        model = act_env.geometry[entity]
+        assert np.allclose(box.center, model.center, atol=0.003), entity
+        assert np.allclose(box.half_extents, model.half_extents, atol=0.003), entity
+
+
+@pytest.mark.sim
+def test_expert_turns_the_knob_end_to_end(act_env) -> None:
+    from comani.evaluation import run_episode
+
+    expert = make_policy()
+    result = run_episode(act_env, expert, parse_task_ref("3", Suite.ACT), 0)
+    assert result.success and result.acsr, result.reason
+    assert result.final_world.knob_angle >= 0.5
+    # Segments tile the executed actions and name the object they are relative to.
+    assert expert.segments[0].start == 0
+    assert all(a.end == b.start for a, b in zip(expert.segments, expert.segments[1:],
+                                                strict=False))
+    assert {s.relative_to for s in expert.segments} == {Entity.STOVE_KNOB}
+    phases = [s.name for i, s in enumerate(expert.segments)
+              if i == 0 or s.name != expert.segments[i - 1].name]  # settling repeats a phase
+    assert phases[:4] == ["approach", "descend", "grasp", "turn"]
+
+
+@pytest.mark.sim
+def test_expert_puts_the_cream_cheese_right_of_the_stove(act_env) -> None:
+    from comani.evaluation import run_episode
+
+    expert = make_policy()
+    result = run_episode(act_env, expert, parse_task_ref("7", Suite.ACT), 1)
+    assert result.acsr, result.reason
+    names = [s.name for s in expert.segments]
+    assert names.index("grasp") < names.index("carry") < names.index("release")
+    relative = {s.name: s.relative_to for s in expert.segments}
+    assert relative["grasp"] is Entity.CREAM_CHEESE and relative["carry"] is Entity.STOVE
+    out = expert.infer(act_env.observe(frozenset()))
+    validate_output(out)
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_expert_runs_a_sequence_with_self_switching() -> None:
+    pytest.importorskip("robosuite")
+    from comani.evaluation import run_episode
+    from comani.sim import make_env
+
+    with make_env(Suite.SEQ) as env:
+        result = run_episode(env, make_policy(), parse_task_ref("0", Suite.SEQ), 0, switch="ss")
+    assert [e.cause for e in result.switches][:2] == ["progress", "progress"], result.reason
+    assert result.success and result.ordered_prefix == 3, result.reason
