@@ -30,5 +30,18 @@ def train(
     typer.echo(f"checkpoint: {checkpoint}")
 
 
+def export_checkpoint(
+    source: Path = typer.Argument(..., help="A training checkpoint (or its run directory)."),
+    target: Path = typer.Argument(..., help="Where to write the inference-only copy."),
+    full_precision: bool = typer.Option(False, "--fp32", help="Keep float32 weights."),
+) -> None:
+    """Strip optimiser state (and halve the weights) so a checkpoint is small enough to ship."""
+    from policies.common.training import export_for_inference
+
+    path = export_for_inference(source, target, half=not full_precision)
+    typer.echo(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
+
+
 def register(app: typer.Typer) -> None:
     app.command("train")(train)
+    app.command("export-checkpoint")(export_checkpoint)

@@ -175,8 +175,8 @@ def _connect(url: str, timeout_s: float) -> Any:
     try:
         from websockets.sync.client import connect
     except ImportError:
-        raise RemotePolicyError("the remote policy needs websockets: pip install "
-                                "'comani[remote]'") from None
+        raise RemotePolicyError("the remote policy needs websockets (a CoMani dependency): "
+                                "pip install 'websockets>=12'") from None
     try:
         # proxy=None: never route a policy connection through an HTTP proxy from the environment
         return connect(url, max_size=MAX_MESSAGE_BYTES, compression=None, open_timeout=timeout_s,

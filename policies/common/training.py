@@ -292,3 +292,20 @@ def train_loop(
                 last_path = save(step)
     assert last_path is not None
     return TrainResult(last_path, step, history)
+
+
+def export_for_inference(src: str | Path, dst: str | Path, half: bool = True) -> Path:
+    """Write a small inference-only copy of a checkpoint: no optimiser, scheduler or RNG state,
+    floating-point weights in float16 when ``half`` (they are cast back to the model's dtype on
+    load). Used for the checkpoint that ships inside the package."""
+    state = load_checkpoint(src)
+    for key in ("optimizer", "scheduler", "torch_rng", "path"):
+        state.pop(key, None)
+    if half:
+        state["model"] = {k: v.half() if v.is_floating_point() else v
+                          for k, v in state["model"].items()}
+    state["exported_from"] = str(src)
+    dst = Path(dst)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(state, dst)
+    return dst

@@ -1,8 +1,9 @@
 """GraphPoint: semantic entity graphs and point trajectories (the paper's method).
 
-``make_policy(checkpoint)`` loads a trained policy; ``make_policy(config="small")`` without a
-checkpoint builds an untrained one (latency benchmarks, smoke tests). Training lives in
-:mod:`policies.graphpoint.training`.
+``make_policy(checkpoint)`` loads a trained policy; ``make_policy()`` loads the checkpoint that
+ships with CoMani (:data:`SHIPPED_CHECKPOINT`, trained on CoMani-Mod with the ``small`` config);
+``make_policy(config="small")`` builds an untrained one (latency benchmarks, smoke tests).
+Training lives in :mod:`policies.graphpoint.training`.
 """
 
 from __future__ import annotations
@@ -18,7 +19,11 @@ from policies.graphpoint.configuration_graphpoint import (
 )
 from policies.graphpoint.modeling_graphpoint import GraphPointModel, GraphPointPolicy
 
-__all__ = ["CONFIGS", "VARIANTS", "GraphPointConfig", "GraphPointModel", "GraphPointPolicy",
+#: Trained by ``comani train --policy graphpoint --config small`` on a generated CoMani-Mod
+#: dataset, exported with ``comani export-checkpoint`` (docs/graphpoint.md has the commands).
+SHIPPED_CHECKPOINT = Path(__file__).parent / "checkpoints" / "graphpoint-small-mod.pt"
+
+__all__ = ["CONFIGS", "SHIPPED_CHECKPOINT", "VARIANTS", "GraphPointConfig", "GraphPointModel", "GraphPointPolicy",
            "get_config", "load_model", "make_policy"]
 
 
@@ -41,9 +46,22 @@ def load_model(checkpoint: str | Path) -> GraphPointModel:
 
 
 def make_policy(checkpoint: str | Path | None = None, variant: str | None = None,
-                seed: int = 0, device: str = "cpu", config: str = "small",
+                seed: int = 0, device: str = "cpu", config: str | None = None,
                 **overrides: Any) -> GraphPointPolicy:
-    """A :class:`GraphPointPolicy`; ``variant`` must match the checkpoint's when both are given."""
+    """A :class:`GraphPointPolicy`; ``variant`` must match the checkpoint's when both are given.
+
+    Without a checkpoint and without ``config`` this is the shipped checkpoint (full variant).
+    """
+    if checkpoint is None and config is None:
+        if variant is not None:
+            raise ValueError(
+                f"no checkpoint ships for variant {variant!r}; train one with `comani train "
+                f"--policy graphpoint --variant {variant} --data D` and pass --checkpoint")
+        if not SHIPPED_CHECKPOINT.exists():
+            raise FileNotFoundError(
+                f"the shipped GraphPoint checkpoint {SHIPPED_CHECKPOINT} is missing; rebuild it "
+                "(docs/graphpoint.md) or pass --checkpoint")
+        checkpoint = SHIPPED_CHECKPOINT
     if checkpoint is not None:
         model = load_model(checkpoint)
         if variant is not None and model.config.variant != variant:
@@ -56,6 +74,6 @@ def make_policy(checkpoint: str | Path | None = None, variant: str | None = None
 
         warnings.warn("graphpoint: no checkpoint given, using an UNTRAINED model (latency and "
                       "wiring checks only); pass checkpoint=PATH for real results", stacklevel=2)
-        cfg = get_config(config, variant, **overrides)
+        cfg = get_config(config or "small", variant, **overrides)
         model = GraphPointModel(cfg, build_language_cache(cfg))
     return GraphPointPolicy(model.to(device), seed=seed)
