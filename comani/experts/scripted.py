@@ -24,6 +24,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from comani.checkers.predicates import box_center, box_corners
+from comani.checkers.thresholds import THRESHOLDS
 from comani.experts.motion import (
     GRIPPER_CLOSED,
     GRIPPER_OPEN,
@@ -111,8 +112,15 @@ PUSH_HEIGHT: dict[Entity, float] = {Entity.BOWL: 0.022, Entity.CREAM_CHEESE: 0.0
 PUSH_STANDOFF = 0.025
 #: How far past the patient's near face the pusher is commanded (the controller's spring).
 PUSH_LEAD = 0.035
-#: A sweep's goal lies this much further right than a put's spot.
-SWEEP_EXTRA_DEPTH = 0.02
+#: A "right of" sweep pushes to the nearest spot the checker accepts with this much to spare on
+#: every bound (pushing stops within PUSH_TOLERANCE and the object slides on a little), searched
+#: on a grid of this step: the shortest push, where a put's spot (deep in the lane) would make it
+#: detour round the front-row objects and the knob.
+SWEEP_GOAL_MARGIN = 0.03
+SWEEP_GOAL_GRID = 0.01
+#: ... and trades push length for up to this much more margin, metre for metre (a pushed box
+#: turns and drifts sideways by a few centimetres).
+SWEEP_GOAL_EXTRA_MARGIN = 0.04
 #: Half the thickness of the closed fingers in the push direction.
 FINGER_HALF_WIDTH = 0.012
 #: Table area the push planner may use (x range, y range), its grid step, and the clearance
@@ -141,6 +149,9 @@ PUSH_BACKOFF = 0.04
 #: Steps between re-aims while pushing.
 PUSH_CHUNK = 3
 PUSH_TOLERANCE = 0.012
+#: After its last leg the object must lie this far inside the "right of" bounds, else the
+#: pusher re-plans (a pushed object drifts sideways; the leg only tracks progress along itself).
+PUSH_ACCEPT_SPARE = 0.015
 MAX_PUSH_CHUNKS = 80
 #: Retries of a grasp that did not lift the object.
 GRASP_RETRIES = 2
@@ -512,11 +523,27 @@ class ScriptedExpert:
             self._last_obs = obs
         return True
 
+    @staticmethod
+    def _swept_far_enough(obs: Mapping[str, Any], patient: Entity, target: Entity,
+                          modifier: Modifier, goal: np.ndarray) -> bool:
+        """The pushed object needs no further push: near the goal, or (right of) inside the
+        checker's bounds by ``PUSH_ACCEPT_SPARE`` (a re-plan to reach the exact spot costs a
+        re-approach, which may drag the object)."""
+        poses = object_poses(obs)
+        here = box_center(poses[patient], ENTITY_BOXES[patient])[:2]
+        if np.linalg.norm(goal - here) < PUSH_TOLERANCE:
+            return True
+        if modifier is not Modifier.RIGHT:
+            return False
+        spares = _right_of_spares(here[None], poses, target)
+        return min(float(spare[0]) for spare in spares) >= PUSH_ACCEPT_SPARE
+
     def _sweep(self, obs: Mapping[str, Any], patient: Entity, target: Entity,
                modifier: Modifier) -> Generator:
-        goal = self._placement(obs, patient, target, modifier)[:2]
-        if modifier is Modifier.RIGHT:  # pushing stops short by up to PUSH_TOLERANCE: aim deeper
-            goal = goal + np.array([0.0, -SWEEP_EXTRA_DEPTH])
+        if modifier is Modifier.RIGHT:
+            goal = _nearest_right_of_spot(object_poses(obs), patient, target)
+        else:
+            goal = self._placement(obs, patient, target, modifier)[:2]
         table_z = object_poses(obs)[patient].pos[2] - float(
             ENTITY_BOXES[patient].half_extents[2] - ENTITY_BOXES[patient].center[2])
         push_z = table_z + PUSH_HEIGHT[patient]
@@ -526,9 +553,9 @@ class ScriptedExpert:
         direction: np.ndarray | None = None
         backing: np.ndarray | None = None
         for _plan in range(PUSH_REPLANS + 1):
-            here = object_poses(obs)[patient].pos[:2]
-            if np.linalg.norm(goal - here) < PUSH_TOLERANCE:
+            if self._swept_far_enough(obs, patient, target, modifier, goal):
                 break
+            here = object_poses(obs)[patient].pos[:2]
             for leg_end in _push_path(here, goal, object_poses(obs), patient):
                 leg_start = object_poses(obs)[patient].pos[:2].copy()
                 length = float(np.linalg.norm(leg_end - leg_start))
@@ -561,8 +588,7 @@ class ScriptedExpert:
                 if stalled:
                     backing = direction  # re-plan from where the object is, approaching afresh
                     break
-            else:
-                break
+            # else: every leg ended, but the object may have drifted off its line: re-plan
         direction = leg if direction is None else direction
         at = np.asarray(obs["eef_pos"], dtype=float)
         back = at - np.array([*(direction * 0.03), 0.0])
@@ -583,6 +609,64 @@ def _clearance(point: np.ndarray, pose: Pose, box: EntityGeometry) -> float:
     local = rot.T @ (np.array([*point, pose.pos[2]]) - pose.pos) - box.center
     outside = np.maximum(np.abs(local[:2]) - box.half_extents[:2], 0.0)
     return float(np.linalg.norm(outside))
+
+
+def _nearest_right_of_spot(poses: dict[Entity, Pose], patient: Entity, target: Entity
+                           ) -> np.ndarray:
+    """The table spot nearest the patient where "patient right of target" holds with
+    ``SWEEP_GOAL_MARGIN`` to spare and the patient touches nothing else (push clearance)."""
+    corners = box_corners(poses[target], ENTITY_BOXES[target])
+    edge, x_lo, x_hi = corners[:, 1].min(), corners[:, 0].min(), corners[:, 0].max()
+    margin, step = SWEEP_GOAL_MARGIN, SWEEP_GOAL_GRID
+    ys = np.arange(edge - THRESHOLDS.right_min_margin - margin,
+                   edge - THRESHOLDS.right_max_distance + margin, -step)
+    xs = np.arange(x_lo - THRESHOLDS.right_x_slack + margin,
+                   x_hi + THRESHOLDS.right_x_slack - margin + 1e-9, step)
+    grid = np.stack(np.meshgrid(xs, ys), axis=-1).reshape(-1, 2)
+    here = box_center(poses[patient], ENTITY_BOXES[patient])[:2]
+    cost = np.linalg.norm(grid - here, axis=1) - sum(
+        np.minimum(spare - margin, SWEEP_GOAL_EXTRA_MARGIN)
+        for spare in _right_of_spares(grid, poses, target))
+    others = [e for e in ENTITY_BOXES if e is not patient]
+    spots = [spot for spot in grid[np.argsort(cost)] if _is_free(spot, poses, patient, others)]
+    if not spots:
+        raise RuntimeError(f"no free table spot right of the {target.phrase} for the "
+                           f"{patient.phrase}: every candidate touches another object")
+    # Prefer one straight push (a detour's turn costs a re-approach and drifts the object).
+    straight = (spot for spot in spots
+                if _is_clear_line(here, spot, poses, patient, others, ends=(here, spot)))
+    return next(straight, spots[0])
+
+
+def _right_of_spares(points: np.ndarray, poses: dict[Entity, Pose], target: Entity
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """How far inside the "right of target" checker's x (depth) and y bounds each centre of
+    ``points`` (N, 2) lies; negative: outside."""
+    corners = box_corners(poses[target], ENTITY_BOXES[target])
+    edge, x_lo, x_hi = corners[:, 1].min(), corners[:, 0].min(), corners[:, 0].max()
+    beyond = edge - points[:, 1]
+    spare_y = np.minimum(beyond - THRESHOLDS.right_min_margin,
+                         THRESHOLDS.right_max_distance - beyond)
+    spare_x = np.minimum(points[:, 0] - (x_lo - THRESHOLDS.right_x_slack),
+                         x_hi + THRESHOLDS.right_x_slack - points[:, 0])
+    return spare_x, spare_y
+
+
+def _is_free(point: np.ndarray, poses: dict[Entity, Pose], patient: Entity,
+             others: list[Entity], ends: tuple[np.ndarray, ...] = ()) -> bool:
+    """The pushed patient centred at ``point`` keeps ``PUSH_MARGIN`` from every one of
+    ``others`` (anywhere within ``PUSH_END_ZONE`` of ``ends`` it may come closer)."""
+    if any(np.linalg.norm(point - end) < PUSH_END_ZONE for end in ends):
+        return True
+    room = PUSH_RADIUS[patient] + PUSH_MARGIN
+    return all(_clearance(point, poses[e], ENTITY_BOXES[e]) >= room for e in others)
+
+
+def _is_clear_line(a: np.ndarray, b: np.ndarray, poses: dict[Entity, Pose], patient: Entity,
+                   others: list[Entity], ends: tuple[np.ndarray, ...]) -> bool:
+    """Pushing the patient straight from ``a`` to ``b`` touches none of ``others``."""
+    n = max(int(np.linalg.norm(b - a) / (PUSH_GRID / 2)), 2)
+    return all(_is_free(p, poses, patient, others, ends) for p in np.linspace(a, b, n)[1:-1])
 
 
 def _half_along(pose: Pose, entity: Entity, direction: np.ndarray) -> float:
@@ -607,20 +691,15 @@ def _push_path(start: np.ndarray, goal: np.ndarray, poses: dict[Entity, Pose],
 
 def _grid_path(start: np.ndarray, goal: np.ndarray, poses: dict[Entity, Pose],
                patient: Entity, others: list[Entity]) -> list[np.ndarray] | None:
-    radius = PUSH_RADIUS[patient]
     xs = np.arange(PUSH_AREA[0][0], PUSH_AREA[0][1] + 1e-9, PUSH_GRID)
     ys = np.arange(PUSH_AREA[1][0], PUSH_AREA[1][1] + 1e-9, PUSH_GRID)
+    ends = (start, goal)  # the ends may sit closer to a neighbour (the goal hugs its target)
 
     def free(point: np.ndarray) -> bool:
-        # The ends may sit closer to a neighbour than the margin (the goal hugs its target).
-        if min(np.linalg.norm(point - start), np.linalg.norm(point - goal)) < PUSH_END_ZONE:
-            return True
-        return all(_clearance(point, poses[e], ENTITY_BOXES[e]) >= radius + PUSH_MARGIN
-                   for e in others)
+        return _is_free(point, poses, patient, others, ends)
 
     def visible(a: np.ndarray, b: np.ndarray) -> bool:
-        n = max(int(np.linalg.norm(b - a) / (PUSH_GRID / 2)), 2)
-        return all(free(p) for p in np.linspace(a, b, n)[1:-1])
+        return _is_clear_line(a, b, poses, patient, others, ends)
 
     if visible(start, goal):
         return [goal]

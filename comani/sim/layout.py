@@ -88,13 +88,18 @@ class SuiteLayout:
 
 _ANY_SLOT = {patient: (0, 1, 2) for patient in PATIENTS}
 #: CoMani-Act sweeps its patients (bowl, cream cheese) along the table: they take the two right
-#: slots, nearest the stove's and plate's right lanes, and the unused wine bottle stays on the
-#: left, so no sweep has to pass another object.
+#: slots and the unused wine bottle stays on the left. The right slots differ from Mod/Seq so that
+#: every sweep has a clear corridor whichever patient is pushed: one slot stands in front of the
+#: stove-plate gap, the other right of the plate's right edge and 0.2 m before the plate, so
+#: a push from either slot to the front of either target's right lane passes the other patient
+#: (between it and the plate, or beside it) without touching it.
+ACT_PATIENT_SLOTS: tuple[tuple[float, float], ...] = ((-0.25, 0.22), (-0.24, -0.14),
+                                                      (-0.25, -0.47))
 _ACT_SLOTS = {Entity.WINE_BOTTLE: (0,), Entity.BOWL: (1, 2), Entity.CREAM_CHEESE: (1, 2)}
 
 LAYOUTS: dict[Suite, SuiteLayout] = {
     Suite.MOD: SuiteLayout(TARGET_REGIONS, PATIENT_SLOTS, _ANY_SLOT),
-    Suite.ACT: SuiteLayout(TARGET_REGIONS, PATIENT_SLOTS, _ACT_SLOTS),
+    Suite.ACT: SuiteLayout(TARGET_REGIONS, ACT_PATIENT_SLOTS, _ACT_SLOTS),
     Suite.SEQ: SuiteLayout(TARGET_REGIONS, PATIENT_SLOTS, _ANY_SLOT),
 }
 

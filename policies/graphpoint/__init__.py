@@ -23,8 +23,8 @@ from policies.graphpoint.modeling_graphpoint import GraphPointModel, GraphPointP
 #: dataset, exported with ``comani export-checkpoint`` (docs/graphpoint.md has the commands).
 SHIPPED_CHECKPOINT = Path(__file__).parent / "checkpoints" / "graphpoint-small-mod.pt"
 
-__all__ = ["CONFIGS", "SHIPPED_CHECKPOINT", "VARIANTS", "GraphPointConfig", "GraphPointModel", "GraphPointPolicy",
-           "get_config", "load_model", "make_policy"]
+__all__ = ["CONFIGS", "SHIPPED_CHECKPOINT", "VARIANTS", "GraphPointConfig", "GraphPointModel",
+           "GraphPointPolicy", "get_config", "load_model", "make_policy"]
 
 
 def load_model(checkpoint: str | Path) -> GraphPointModel:
