@@ -14,15 +14,16 @@ import torch
 from torch.utils.data import default_collate
 
 from comani.protocol import Policy, validate_output
-from comani.sim.keypoints import gripper_keypoints, quat_to_matrix
+from comani.sim.keypoints import gripper_keypoints
+from comani.sim.rotations import quat_to_matrix
 from comani.tasks import PaperIndex, Suite, get_task
 from policies.baselines.base import (
     LAZY_KEYS,
-    axis_angle_to_matrix,
     build_embeddings,
     decode_actions,
     encode_actions,
-    matrix_to_axis_angle,
+    matrices_to_rotvecs,
+    rotvec_to_matrix,
 )
 from policies.common.dataset import WindowDataset
 from policies.common.diffusion import ConditionalUnet1D, NoiseScheduler
@@ -136,7 +137,7 @@ def test_axis_angle_round_trip_including_near_pi() -> None:
     axes /= np.linalg.norm(axes, axis=1, keepdims=True)
     angles = np.concatenate([rng.uniform(0, np.pi - 1e-3, 60), [1e-9, 0.0, np.pi - 1e-6, 3.0]])
     vectors = axes * angles[:, None]
-    back = matrix_to_axis_angle(axis_angle_to_matrix(torch.as_tensor(vectors)).numpy())
+    back = matrices_to_rotvecs(rotvec_to_matrix(torch.as_tensor(vectors)).numpy())
     assert np.allclose(back, vectors, atol=1e-5)
 
 

@@ -41,28 +41,25 @@ from comani.datagen.mimicgen import (
 )
 from comani.datagen.poses import (
     action_from_pose,
-    axis_angle_to_matrix,
     interpolate_poses,
     make_pose,
-    matrix_to_axis_angle,
-    matrix_to_quat,
     pose_from_action,
     retarget,
     rotation_angle,
 )
 from comani.datagen.stats import stats_path
-from comani.sim.keypoints import quat_to_matrix
+from comani.sim.rotations import matrix_to_quat, matrix_to_rotvec, quat_to_matrix, rotvec_to_matrix
 from comani.tasks import Entity, PaperIndex, Suite, get_task
 
 TESTS = Path(__file__).parent
 
 
 def yaw(angle: float) -> np.ndarray:
-    return axis_angle_to_matrix(np.array([0.0, 0.0, angle]))
+    return rotvec_to_matrix(np.array([0.0, 0.0, angle]))
 
 
 def random_pose(rng: np.random.Generator) -> np.ndarray:
-    return make_pose(rng.normal(size=3), axis_angle_to_matrix(rng.normal(size=3)))
+    return make_pose(rng.normal(size=3), rotvec_to_matrix(rng.normal(size=3)))
 
 
 def pos_quat(pose: np.ndarray) -> np.ndarray:
@@ -79,11 +76,11 @@ def test_rotation_conversions_round_trip():
     for _ in range(50):
         rotvec = rng.normal(size=3)
         rotvec *= min(1.0, 3.0 / np.linalg.norm(rotvec))  # stay below pi
-        rot = axis_angle_to_matrix(rotvec)
-        np.testing.assert_allclose(matrix_to_axis_angle(rot), rotvec, atol=1e-9)
+        rot = rotvec_to_matrix(rotvec)
+        np.testing.assert_allclose(matrix_to_rotvec(rot), rotvec, atol=1e-9)
         np.testing.assert_allclose(quat_to_matrix(matrix_to_quat(rot)), rot, atol=1e-9)
-    half_turn = axis_angle_to_matrix(np.array([0.0, np.pi, 0.0]))
-    np.testing.assert_allclose(axis_angle_to_matrix(matrix_to_axis_angle(half_turn)), half_turn,
+    half_turn = rotvec_to_matrix(np.array([0.0, np.pi, 0.0]))
+    np.testing.assert_allclose(rotvec_to_matrix(matrix_to_rotvec(half_turn)), half_turn,
                                atol=1e-9)
 
 
@@ -251,7 +248,7 @@ def test_attempt_follows_moved_objects():
     bowl, plate = np.array([0.2, 0.25, 0.85]), np.array([-0.1, -0.3, 0.85])
     scene = StubScene({Entity.BOWL: np.array([*bowl, 1, 0, 0, 0]),
                        Entity.PLATE: np.array([*plate, 1, 0, 0, 0])},
-                      make_pose(np.array([0.0, 0.0, 1.2]), axis_angle_to_matrix([np.pi, 0, 0])))
+                      make_pose(np.array([0.0, 0.0, 1.2]), rotvec_to_matrix([np.pi, 0, 0])))
     config = GenerationConfig(boundary_offset=(0, 0), noise=NoiseConfig(0.0, 0.0))
     plan = run_attempt(sources, scene, config, np.random.default_rng(0))
     assert not plan.truncated and plan.source_names == ["a", "a"]
@@ -274,7 +271,7 @@ def test_transit_segment_starts_at_the_moved_patient_and_ends_at_the_target():
     src = SourceDemo("a", src.actions, src.entity_poses, (src.segments[0], carry))
     bowl, plate = np.array([-0.2, 0.3, 0.85]), np.array([0.05, -0.25, 0.85])
     frame = make_pose(plate, np.eye(3))
-    tcp = make_pose(bowl + np.array([0, 0, 0.15]), axis_angle_to_matrix([np.pi, 0, 0]))
+    tcp = make_pose(bowl + np.array([0, 0, 0.15]), rotvec_to_matrix([np.pi, 0, 0]))
     actions, n_join = plan_segment(src, 1, frame, tcp, 1.0,
                                    current_origin=make_pose(bowl, np.eye(3)))
     carried = actions[n_join:]

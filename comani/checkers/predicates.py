@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from comani.checkers.thresholds import THRESHOLDS, Thresholds
-from comani.sim.keypoints import quat_to_matrix
+from comani.sim.rotations import quat_to_matrix
 from comani.sim.state import TABLE, EntityGeometry, Pose, WorldState
 from comani.tasks.registry import Subtask
 from comani.tasks.vocabulary import Action, Entity, Modifier

@@ -23,14 +23,14 @@ import numpy as np
 
 from comani.datagen.poses import (
     action_from_pose,
-    axis_angle_to_matrix,
     interpolate_poses,
     invert_pose,
-    matrix_to_axis_angle,
+    matrix_to_rotvec,
     pose_from_action,
     pose_from_pos_quat,
     retarget,
     rotation_angle,
+    rotvec_to_matrix,
     translation_only,
     yaw_only,
 )
@@ -346,7 +346,7 @@ class NoiseConfig:
 
 
 def _perturb_rotvec(rotvec: np.ndarray, delta: np.ndarray) -> np.ndarray:
-    return matrix_to_axis_angle(axis_angle_to_matrix(delta) @ axis_angle_to_matrix(rotvec))
+    return matrix_to_rotvec(rotvec_to_matrix(delta) @ rotvec_to_matrix(rotvec))
 
 
 @dataclass(frozen=True)

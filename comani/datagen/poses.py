@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from comani.sim.keypoints import quat_to_matrix
+from comani.sim.rotations import matrix_to_rotvec, quat_to_matrix, rotvec_to_matrix
 
 
 def make_pose(pos: np.ndarray, rot: np.ndarray) -> np.ndarray:
@@ -32,59 +32,15 @@ def invert_pose(pose: np.ndarray) -> np.ndarray:
     return make_pose(-rot_t @ pose[:3, 3], rot_t)
 
 
-def axis_angle_to_matrix(rotvec: np.ndarray) -> np.ndarray:
-    """Rodrigues' formula; the action's orientation is an axis-angle vector."""
-    rotvec = np.asarray(rotvec, dtype=float)
-    angle = float(np.linalg.norm(rotvec))
-    if angle < 1e-12:
-        return np.eye(3)
-    k = rotvec / angle
-    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + np.sin(angle) * kx + (1.0 - np.cos(angle)) * kx @ kx
-
-
-def matrix_to_axis_angle(rot: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`axis_angle_to_matrix`, stable near 0 and pi (via the quaternion)."""
-    quat = matrix_to_quat(rot)
-    if quat[0] < 0:  # the shorter of the two equivalent rotations
-        quat = -quat
-    sin_half = float(np.linalg.norm(quat[1:]))
-    if sin_half < 1e-12:
-        return np.zeros(3)
-    angle = 2.0 * np.arctan2(sin_half, quat[0])
-    return quat[1:] / sin_half * angle
-
-
-def matrix_to_quat(rot: np.ndarray) -> np.ndarray:
-    """Rotation matrix -> unit quaternion (w, x, y, z), Shepperd's method."""
-    m = np.asarray(rot, dtype=float)
-    trace = np.trace(m)
-    if trace > 0:
-        s = 2.0 * np.sqrt(trace + 1.0)
-        quat = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s,
-                (m[1, 0] - m[0, 1]) / s]
-    else:
-        i = int(np.argmax(np.diag(m)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * np.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k])
-        quat = [0.0, 0.0, 0.0, 0.0]
-        quat[0] = (m[k, j] - m[j, k]) / s
-        quat[1 + i] = 0.25 * s
-        quat[1 + j] = (m[j, i] + m[i, j]) / s
-        quat[1 + k] = (m[k, i] + m[i, k]) / s
-    out = np.asarray(quat)
-    return out / np.linalg.norm(out)
-
-
 def pose_from_action(action: np.ndarray) -> np.ndarray:
     """The TCP target pose of an absolute 7-D action (pos, axis-angle, gripper)."""
     action = np.asarray(action, dtype=float)
-    return make_pose(action[:3], axis_angle_to_matrix(action[3:6]))
+    return make_pose(action[:3], rotvec_to_matrix(action[3:6]))
 
 
 def action_from_pose(pose: np.ndarray, gripper: float) -> np.ndarray:
     """An absolute 7-D action that drives the TCP to ``pose`` with the given gripper command."""
-    return np.concatenate([pose[:3, 3], matrix_to_axis_angle(pose[:3, :3]), [gripper]])
+    return np.concatenate([pose[:3, 3], matrix_to_rotvec(pose[:3, :3]), [gripper]])
 
 
 def yaw_only(pose: np.ndarray) -> np.ndarray:
@@ -115,8 +71,8 @@ def retarget(eef_poses: np.ndarray, source_frame: np.ndarray, new_frame: np.ndar
 
 def slerp_matrices(rot_a: np.ndarray, rot_b: np.ndarray, fraction: float) -> np.ndarray:
     """Rotation ``fraction`` of the way from ``rot_a`` to ``rot_b`` along the shortest arc."""
-    relative = matrix_to_axis_angle(rot_a.T @ rot_b)
-    return rot_a @ axis_angle_to_matrix(relative * fraction)
+    relative = matrix_to_rotvec(rot_a.T @ rot_b)
+    return rot_a @ rotvec_to_matrix(relative * fraction)
 
 
 def interpolate_poses(start: np.ndarray, end: np.ndarray, num_steps: int) -> np.ndarray:

@@ -50,7 +50,7 @@ from comani.datagen.mimicgen import (
     segments_from_boundaries,
 )
 from comani.datagen.poses import make_pose
-from comani.sim.keypoints import quat_to_matrix
+from comani.sim.rotations import quat_to_matrix
 from comani.sim.state import WorldState
 from comani.tasks import Entity, Suite, Task
 

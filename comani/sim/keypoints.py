@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
+
 # Measured on robosuite 1.5.2's Panda gripper (TCP = its grip site): the hand flange is 0.097 m
 # behind the TCP, the finger bodies' origins 0.0446 m behind it; the fingers open to 0.08 m.
 ROOT_DEPTH = 0.097
@@ -46,17 +47,6 @@ def reference_keypoints(opening: float) -> np.ndarray:
             [0.0, half, 0.0],
             [0.0, -half, 0.0],
             [0.0, 0.0, 0.0],
-        ]
-    )
-
-
-def quat_to_matrix(quat_wxyz: np.ndarray) -> np.ndarray:
-    w, x, y, z = np.asarray(quat_wxyz, dtype=float) / np.linalg.norm(quat_wxyz)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
         ]
     )
 

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from comani.protocol import ACTION_DIM
+from comani.sim.rotations import matrix_to_rotvec
 from comani.tasks.registry import Subtask
 from policies.common.language import EmbeddingCache, get_text_encoder
 from policies.common.normalization import FeatureStats, Normalizer
@@ -102,7 +103,7 @@ def pick_config(presets: Mapping[str, ConfigT], name: str | ConfigT,
 # --------------------------------------------------------------------------------------------
 
 
-def axis_angle_to_matrix(axis_angle: torch.Tensor) -> torch.Tensor:
+def rotvec_to_matrix(axis_angle: torch.Tensor) -> torch.Tensor:
     """Rodrigues' formula, (..., 3) -> (..., 3, 3); exact at zero angle."""
     angle = axis_angle.norm(dim=-1, keepdim=True)
     axis = axis_angle / angle.clamp_min(1e-8)
@@ -138,38 +139,16 @@ def rot6d_to_matrix(rot6d: torch.Tensor) -> torch.Tensor:
     return torch.stack([c1, c2, c3], dim=-1)
 
 
-def matrix_to_axis_angle(matrix: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) -> (..., 3) via the quaternion, which stays accurate near an angle of pi."""
+def matrices_to_rotvecs(matrix: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) -> (..., 3) axis-angle vectors (one rotation at a time: chunks are short)."""
     m = np.asarray(matrix, dtype=np.float64)
-    flat = m.reshape(-1, 3, 3)
-    out = np.empty((flat.shape[0], 3))
-    for i, r in enumerate(flat):
-        trace = np.trace(r)
-        # Shepperd: pick the largest of w, x, y, z as the divisor
-        candidates = [trace, r[0, 0], r[1, 1], r[2, 2]]
-        k = int(np.argmax(candidates))
-        if k == 0:
-            w = 0.5 * np.sqrt(max(1.0 + trace, 0.0))
-            xyz = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]]) / (4 * w)
-        else:
-            i0, i1, i2 = (k - 1, k % 3, (k + 1) % 3)
-            s = 0.5 * np.sqrt(max(1.0 + r[i0, i0] - r[i1, i1] - r[i2, i2], 0.0))
-            xyz = np.zeros(3)
-            xyz[i0] = s
-            xyz[i1] = (r[i1, i0] + r[i0, i1]) / (4 * s)
-            xyz[i2] = (r[i2, i0] + r[i0, i2]) / (4 * s)
-            w = (r[i2, i1] - r[i1, i2]) / (4 * s)
-        if w < 0:
-            w, xyz = -w, -xyz
-        sin_half = np.linalg.norm(xyz)
-        angle = 2 * np.arctan2(sin_half, w)
-        out[i] = xyz / sin_half * angle if sin_half > 1e-12 else 2 * xyz
-    return out.reshape(*m.shape[:-2], 3)
+    flat = [matrix_to_rotvec(r) for r in m.reshape(-1, 3, 3)]
+    return np.asarray(flat).reshape(*m.shape[:-2], 3)
 
 
 def encode_actions(actions: torch.Tensor) -> torch.Tensor:
     """Dataset actions (..., 7) -> model actions (..., 10)."""
-    rot6d = matrix_to_rot6d(axis_angle_to_matrix(actions[..., 3:6]))
+    rot6d = matrix_to_rot6d(rotvec_to_matrix(actions[..., 3:6]))
     return torch.cat([actions[..., :3], rot6d, actions[..., 6:7]], dim=-1)
 
 
@@ -178,7 +157,7 @@ def decode_actions(model_actions: torch.Tensor) -> np.ndarray:
     matrix = rot6d_to_matrix(model_actions[..., 3:9]).detach().cpu().double().numpy()
     pos = model_actions[..., :3].detach().cpu().double().numpy()
     grip = np.clip(model_actions[..., 9:10].detach().cpu().double().numpy(), -1.0, 1.0)
-    return np.concatenate([pos, matrix_to_axis_angle(matrix), grip], axis=-1)
+    return np.concatenate([pos, matrices_to_rotvecs(matrix), grip], axis=-1)
 
 
 def proprio_vector(obs: Mapping[str, torch.Tensor]) -> torch.Tensor:

@@ -24,12 +24,12 @@ import torch
 from torch import nn
 
 from comani.sim.keypoints import pose_from_keypoints
+from comani.sim.rotations import matrix_to_rotvec
 from policies.baselines.base import (
     PROPRIO_KEYS,
     BaselineModel,
     fit_normalizer,
     last_frames,
-    matrix_to_axis_angle,
 )
 from policies.baselines.point_policy.configuration_point_policy import PointPolicyConfig
 from policies.common.language import EmbeddingCache
@@ -144,6 +144,6 @@ class PointPolicyModel(BaselineModel):
             for j in range(h):
                 pos, rot, _opening = pose_from_keypoints(world[i, j])
                 actions[i, j, :3] = pos
-                actions[i, j, 3:6] = matrix_to_axis_angle(rot)
+                actions[i, j, 3:6] = matrix_to_rotvec(rot)
         actions[..., 6] = np.clip(gripper.double().cpu().numpy(), -1.0, 1.0)
         return actions
