@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import numpy as np
 
-
 # Measured on robosuite 1.5.2's Panda gripper (TCP = its grip site): the hand flange is 0.097 m
 # behind the TCP, the finger bodies' origins 0.0446 m behind it; the fingers open to 0.08 m.
 ROOT_DEPTH = 0.097
