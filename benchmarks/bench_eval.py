@@ -103,6 +103,25 @@ def time_policy(policy: Any, obs: dict[str, Any], calls: int) -> dict[str, float
             "policy_ms_p95": float(np.percentile(times, 95)), "policy_calls": calls}
 
 
+def time_pipeline(env: Any, policy: Any, calls: int) -> dict[str, float]:
+    """Milliseconds per policy call *including* rendering and perception of the frame it
+    consumes (``env.observe`` with the policy's keys), i.e. what a deployed call costs."""
+    keys = PROPRIO_KEYS | frozenset(getattr(policy, "observation_keys", ()))
+    policy.infer(env.observe(keys))
+    perceive, total = [], []
+    for _ in range(calls):
+        start = time.perf_counter()
+        obs = env.observe(keys)
+        middle = time.perf_counter()
+        policy.infer(obs)
+        end = time.perf_counter()
+        perceive.append(1e3 * (middle - start))
+        total.append(1e3 * (end - start))
+    median = statistics.median(total)
+    return {"perception_ms_median": statistics.median(perceive), "pipeline_ms_median": median,
+            "pipeline_hz": 1e3 / median}
+
+
 def time_episodes(suite: str, policy: str, checkpoint: str | None, variant: str | None,
                   episodes: int, max_steps: int | None, fake: bool) -> dict[str, float]:
     """Episodes/min through the evaluation runner itself (records, checkers and all)."""
@@ -140,7 +159,10 @@ def run_bench(suite: str = "mod", policy: str = "scripted", checkpoint: str | No
     task = parse_task_list("0", suite)[0]
     built = time.perf_counter()
     the_policy = make_policy(policy, checkpoint=checkpoint, variant=variant)
-    env = make_env(suite, control=getattr(the_policy, "control", "absolute"))
+    needs_camera = bool(frozenset(getattr(the_policy, "observation_keys", ())) - PROPRIO_KEYS)
+    env = (make_env(suite, control=getattr(the_policy, "control", "absolute"))
+           if fake else make_env(suite, camera=needs_camera,
+                                 control=getattr(the_policy, "control", "absolute")))
     setup_s = time.perf_counter() - built
     try:
         env.set_observation_keys(PROPRIO_KEYS | frozenset(getattr(the_policy, "observation_keys",
@@ -148,6 +170,8 @@ def run_bench(suite: str = "mod", policy: str = "scripted", checkpoint: str | No
         obs = env.reset(task, 0)
         the_policy.reset(task.subtasks[0].instruction, task.subtasks[0])
         latency = time_policy(the_policy, obs, calls)
+        if needs_camera and not fake:
+            latency.update(time_pipeline(env, the_policy, max(calls // 5, 5)))
         obs = env.reset(task, 0)
         stepping = time_env_steps(env, obs, steps)
     finally:
@@ -185,6 +209,9 @@ ROWS = (
     ("env.step / (substeps x mj_step)", "env_step_over_physics", "{:.2f}x"),
     ("policy.infer (median)", "policy_ms_median", "{:.2f} ms"),
     ("policy.infer (p95)", "policy_ms_p95", "{:.2f} ms"),
+    ("perception per call", "perception_ms_median", "{:.1f} ms"),
+    ("full pipeline per call", "pipeline_ms_median", "{:.1f} ms"),
+    ("full pipeline rate", "pipeline_hz", "{:.1f} Hz"),
     ("episodes/min (1 worker)", "episodes_per_min", "{:.2f}"),
     ("steps/s inside episodes", "episode_steps_per_s", "{:.0f}"),
     ("set-up per worker", "setup_s", "{:.1f} s"),
@@ -203,7 +230,8 @@ def print_table(result: dict[str, Any]) -> None:
     table.add_column("value", justify="right")
     for label, key, fmt in ROWS:
         value = result.get(key)
-        table.add_row(label, "n/a" if value is None else fmt.format(value))
+        if value is not None or not key.startswith(("perception", "pipeline")):
+            table.add_row(label, "n/a" if value is None else fmt.format(value))
     Console().print(table)
 
 

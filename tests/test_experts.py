@@ -5,9 +5,20 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from comani.checkers.predicates import box_corners
+from comani.checkers.thresholds import THRESHOLDS
 from comani.experts import ENTITY_BOXES, make_policy
 from comani.experts.motion import TOP_DOWN, release_and_lift, top_down
-from comani.experts.scripted import _clearance, _grip_heading, _push_path
+from comani.experts.scripted import (
+    PUSH_MARGIN,
+    PUSH_RADIUS,
+    SWEEP_GOAL_MARGIN,
+    _clearance,
+    _grip_heading,
+    _is_clear_line,
+    _nearest_right_of_spot,
+    _push_path,
+)
 from comani.protocol import validate_output
 from comani.sim.state import Pose
 from comani.tasks import Entity, Suite, parse_task_ref
@@ -50,6 +61,45 @@ def test_push_path_goes_around_an_obstacle() -> None:
                                                                    strict=True)])
     knob = poses[Entity.STOVE_KNOB]
     assert min(_clearance(p, knob, ENTITY_BOXES[Entity.STOVE_KNOB]) for p in points) > 0.05
+
+
+def _poses_far_except(**placed: tuple[float, float]) -> dict[Entity, Pose]:
+    """Every entity parked far off the table except the ones given as name=(x, y)."""
+    poses = {e: Pose(np.array([5.0, 5.0 + i, 0.8]), UPRIGHT) for i, e in enumerate(ENTITY_BOXES)}
+    for name, xy in placed.items():
+        poses[Entity(name)] = Pose(np.array([*xy, 0.8]), UPRIGHT)
+    return poses
+
+
+def test_sweep_goal_is_the_nearest_spot_the_checker_accepts() -> None:
+    poses = _poses_far_except(plate=(0.03, -0.31), bowl=(-0.24, -0.40))
+    spot = _nearest_right_of_spot(poses, Entity.BOWL, Entity.PLATE)
+    corners = box_corners(poses[Entity.PLATE], ENTITY_BOXES[Entity.PLATE])
+    beyond = corners[:, 1].min() - spot[1]
+    assert THRESHOLDS.right_min_margin + SWEEP_GOAL_MARGIN - 1e-9 <= beyond
+    assert beyond <= THRESHOLDS.right_max_distance - SWEEP_GOAL_MARGIN + 1e-9
+    assert corners[:, 0].min() - THRESHOLDS.right_x_slack + SWEEP_GOAL_MARGIN - 1e-9 <= spot[0]
+    assert _clearance(spot, poses[Entity.PLATE], ENTITY_BOXES[Entity.PLATE]) >= (
+        PUSH_RADIUS[Entity.BOWL] + PUSH_MARGIN)
+    # nearer the bowl than the middle of the plate's right lane (a put's spot)
+    lane_middle = np.array([0.03, corners[:, 1].min() - 0.1])
+    bowl = poses[Entity.BOWL].pos[:2]
+    assert np.linalg.norm(spot - bowl) < np.linalg.norm(lane_middle - bowl) - 0.05
+
+
+def test_sweep_goal_prefers_a_spot_reachable_in_one_straight_push() -> None:
+    free = _poses_far_except(plate=(0.03, -0.31), bowl=(-0.24, -0.40))
+    nearest = _nearest_right_of_spot(free, Entity.BOWL, Entity.PLATE)
+    # the cream cheese beside the straight line to that spot: the goal moves to one in clear view
+    poses = _poses_far_except(plate=(0.03, -0.31), bowl=(-0.24, -0.40),
+                              cream_cheese=(-0.10, -0.52))
+    spot = _nearest_right_of_spot(poses, Entity.BOWL, Entity.PLATE)
+    start = poses[Entity.BOWL].pos[:2]
+    others = [e for e in ENTITY_BOXES if e is not Entity.BOWL]
+    assert not _is_clear_line(start, nearest, poses, Entity.BOWL, others, ends=(start, nearest))
+    assert _is_clear_line(start, spot, poses, Entity.BOWL, others, ends=(start, spot))
+    assert _clearance(spot, poses[Entity.CREAM_CHEESE], ENTITY_BOXES[Entity.CREAM_CHEESE]) >= (
+        PUSH_RADIUS[Entity.BOWL] + PUSH_MARGIN)
 
 
 # ------------------------------------------------------------------------------------------------

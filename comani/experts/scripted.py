@@ -108,7 +108,7 @@ TURN_STEPS = 36
 TURN_LIFT = 0.015
 #: Sweeping: pusher height above the table per patient, its stand-off behind the patient, the
 #: push speed and how close to the goal counts as arrived.
-PUSH_HEIGHT: dict[Entity, float] = {Entity.BOWL: 0.022, Entity.CREAM_CHEESE: 0.014}
+PUSH_HEIGHT: dict[Entity, float] = {Entity.BOWL: 0.022, Entity.CREAM_CHEESE: 0.010}
 PUSH_STANDOFF = 0.025
 #: How far past the patient's near face the pusher is commanded (the controller's spring).
 PUSH_LEAD = 0.035
@@ -590,11 +590,20 @@ class ScriptedExpert:
                     break
             # else: every leg ended, but the object may have drifted off its line: re-plan
         direction = leg if direction is None else direction
+        obs = yield from self._let_go(obs, target, heading)
         at = np.asarray(obs["eef_pos"], dtype=float)
         back = at - np.array([*(direction * 0.03), 0.0])
-        obs = yield "release", target, self._move(obs, back, heading, GRIPPER_CLOSED, FINE_STEP)
+        obs = yield "release", target, self._move(obs, back, heading, GRIPPER_OPEN, FINE_STEP)
         yield "retreat", target, self._move(obs, _raised(back, APPROACH_HEIGHT), heading,
-                                            GRIPPER_CLOSED, FINE_STEP)
+                                            GRIPPER_OPEN, FINE_STEP)
+
+    @staticmethod
+    def _let_go(obs: Mapping[str, Any], relative_to: Entity, heading: float) -> Generator:
+        """Open the pushing fingers where they are before leaving: the thin cheese can wedge
+        between the closed fingertips and would be lifted with them."""
+        at = np.asarray(obs["eef_pos"], dtype=float)
+        return (yield "release", relative_to, hold(at, top_down(heading), GRIPPER_OPEN,
+                                                   GRIPPER_STEPS))
 
 
 def tcp_yaw_of(obs: Mapping[str, Any]) -> float:

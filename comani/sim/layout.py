@@ -11,7 +11,7 @@ within the Panda's comfortable reach, and the cabinet top (0.22 m) is reachable 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from itertools import permutations
 
 import numpy as np
@@ -77,6 +77,9 @@ class SuiteLayout:
     allowed_slots: dict[Entity, tuple[int, ...]]
     #: Largest initial knob angle (rad); the rotate goal is >= 0.5 rad, so keep well below.
     knob_max: float = 0.0
+    #: Nominal heading of a patient in each slot (its yaw jitter is drawn around it); 0 where
+    #: not listed.
+    slot_yaw: dict[Entity, tuple[float, ...]] = field(default_factory=dict)
 
     def assignments(self) -> list[tuple[int, ...]]:
         """Every slot assignment (in ``PATIENTS`` order) that respects ``allowed_slots``."""
@@ -96,10 +99,16 @@ _ANY_SLOT = {patient: (0, 1, 2) for patient in PATIENTS}
 ACT_PATIENT_SLOTS: tuple[tuple[float, float], ...] = ((-0.25, 0.22), (-0.24, -0.14),
                                                       (-0.25, -0.47))
 _ACT_SLOTS = {Entity.WINE_BOTTLE: (0,), Entity.BOWL: (1, 2), Entity.CREAM_CHEESE: (1, 2)}
+#: A pushed box moves along the normal of the face it is pushed on, whatever the push direction.
+#: In the right slot the cream cheese lies with its long side to the robot, so both its pushes
+#: from there (forward past the plate, forward-left to the stove) act on that 8 cm face; in the
+#: left slot it lies along x (its pushes are forward and right, the measured better heading).
+_ACT_CHEESE_YAW = (0.0, 0.0, np.pi / 2)
 
 LAYOUTS: dict[Suite, SuiteLayout] = {
     Suite.MOD: SuiteLayout(TARGET_REGIONS, PATIENT_SLOTS, _ANY_SLOT),
-    Suite.ACT: SuiteLayout(TARGET_REGIONS, ACT_PATIENT_SLOTS, _ACT_SLOTS),
+    Suite.ACT: SuiteLayout(TARGET_REGIONS, ACT_PATIENT_SLOTS, _ACT_SLOTS,
+                           slot_yaw={Entity.CREAM_CHEESE: _ACT_CHEESE_YAW}),
     Suite.SEQ: SuiteLayout(TARGET_REGIONS, PATIENT_SLOTS, _ANY_SLOT),
 }
 
@@ -121,9 +130,11 @@ def sample_placements(
         order = tuple(rng.permutation(len(PATIENTS)))
     else:
         order = choices[int(rng.integers(len(choices)))]
-    for entity, slot in zip(PATIENTS, (layout.patient_slots[i] for i in order), strict=True):
-        xy = np.asarray(slot) + rng.uniform(-1.0, 1.0, 2) * np.asarray(PATIENT_JITTER)
-        yaw = rng.uniform(-1.0, 1.0) * PATIENT_YAW_JITTER[entity]
+    for entity, index in zip(PATIENTS, order, strict=True):
+        xy = np.asarray(layout.patient_slots[index]) + rng.uniform(-1.0, 1.0, 2) * np.asarray(
+            PATIENT_JITTER)
+        nominal = layout.slot_yaw[entity][index] if entity in layout.slot_yaw else 0.0
+        yaw = nominal + rng.uniform(-1.0, 1.0) * PATIENT_YAW_JITTER[entity]
         height = TABLE_TOP_Z + rest_height(geometry[entity])
         out[entity] = np.concatenate([xy, [height], yaw_quat(yaw)])
     knob = float(rng.uniform(0.0, layout.knob_max)) if layout.knob_max > 0 else 0.0
