@@ -191,6 +191,8 @@ class _Episode:
         self.env = env
         self.obs = obs
         self.recorder = recorder
+        #: What the policy reads: observed right before each call when nothing records frames.
+        self.policy_keys: frozenset[str] = PROPRIO_KEYS
         self.trajectory: list[WorldState] = [env.world_state()]
         self.tracker = CompletionTracker(task.subtasks, env.geometry, self.trajectory[0],
                                          hold_steps=GOAL_HOLD_STEPS)
@@ -217,6 +219,8 @@ def _run_subtask(episode: _Episode, policy: Policy, index: int, last: bool, swit
     """Drive one subtask until it ends; return (cause, error message or None)."""
     confident_calls = 0
     while episode.steps < end_step:
+        if episode.recorder is None:
+            episode.obs = episode.env.observe(episode.policy_keys)
         try:
             actions, progress = validate_output(policy.infer(episode.obs))
         except PolicyOutputError as exc:
@@ -258,7 +262,10 @@ def run_episode(env: Any, policy: Policy, task: Task, init_index: int, *,
     if callable(getattr(policy, "set_seed", None)):
         policy.set_seed(seed)
     keys = PROPRIO_KEYS | frozenset(getattr(policy, "observation_keys", ()))
-    env.set_observation_keys(keys)
+    # Rendering and perception cost ~30 ms a frame: after each control step observe only
+    # proprioception, and render what the policy reads when it is asked (once per chunk) --
+    # unless a recorder logs every frame.
+    env.set_observation_keys(keys if recorder is not None else PROPRIO_KEYS)
     total_budget = max_steps or step_budget(task)
     subtask_budget = SEQUENCE_SUBTASK_STEP_BUDGET if task.is_sequence else total_budget
     records: list[SubtaskRecord] = []
@@ -266,6 +273,7 @@ def run_episode(env: Any, policy: Policy, task: Task, init_index: int, *,
     error: str | None = None
     try:
         episode = _Episode(env, task, env.reset(task, init_index), recorder)
+        episode.policy_keys = keys
         for index, subtask in enumerate(task.subtasks):
             start = episode.steps
             if index > 0:
