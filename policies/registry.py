@@ -7,9 +7,10 @@ plug their own policy in without editing CoMani.
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Callable
 from typing import Any
+
+from comani.importing import load_target
 
 #: name -> factory ``make_policy(checkpoint=None, variant=None, **kwargs) -> Policy``
 POLICIES: dict[str, str] = {
@@ -44,12 +45,10 @@ def register_policy(name: str, target: str, trainer: str | None = None) -> None:
 
 
 def _load(target: str) -> Callable[..., Any]:
-    module_name, _, attr = target.partition(":")
-    module = importlib.import_module(module_name)
     try:
-        return getattr(module, attr)
-    except AttributeError:
-        raise UnknownPolicyError(f"{module_name} has no attribute {attr!r}") from None
+        return load_target(target)
+    except LookupError as exc:
+        raise UnknownPolicyError(str(exc)) from None
 
 
 def resolve(spec: str, table: dict[str, str], what: str) -> Callable[..., Any]:

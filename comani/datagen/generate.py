@@ -15,7 +15,6 @@ The simulator is behind :class:`DemoFactory` (built inside each worker process f
 
 from __future__ import annotations
 
-import importlib
 import json
 import multiprocessing as mp
 import os
@@ -32,6 +31,7 @@ import numpy as np
 
 from comani.datagen.hdf5 import Dataset, DatasetError, DatasetWriter, Demo
 from comani.datagen.stats import TaskStats, build_stats, write_stats
+from comani.importing import load_target
 from comani.tasks import Split, Suite, Task, suite_tasks
 
 
@@ -96,8 +96,7 @@ class FactorySpec:
     kwargs: Mapping[str, Any] = field(default_factory=dict)
 
     def build(self) -> DemoFactory:
-        module_name, _, attr = self.target.partition(":")
-        return getattr(importlib.import_module(module_name), attr)(**dict(self.kwargs))
+        return load_target(self.target)(**dict(self.kwargs))
 
 
 @dataclass

@@ -8,7 +8,6 @@ do not survive pickling or forking.
 
 from __future__ import annotations
 
-import importlib
 import random
 import sys
 import time
@@ -21,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from comani.evaluation.records import REPLAYS_DIR
+from comani.importing import load_target
 from comani.protocol import PROPRIO_KEYS
 from comani.tasks import CodeId, Suite, Task, get_task
 
@@ -199,5 +199,4 @@ def seed_everything(seed: int) -> None:
 def _callable(target: Callable[..., Any] | str) -> Callable[..., Any]:
     if callable(target):
         return target
-    module, _, name = target.partition(":")
-    return getattr(importlib.import_module(module), name)
+    return load_target(target)
