@@ -3,7 +3,8 @@
 One chunk = the encoder once + ``flow_steps`` (10) Euler steps of the decoder, batch 1, plus the
 Kabsch pose recovery and camera-to-world conversion that :class:`GraphPointPolicy` does. Measured
 on untrained weights (latency does not depend on the values) with the fake text encoder
-(the real one only fills the embedding cache, outside the loop), ``torch.set_num_threads(2)``.
+(the real one only fills the embedding cache, outside the loop), with the inference thread
+count the policies use (one, see ``policies.common.runtime``; ``--threads`` overrides).
 
 Targets: >= 20 Hz for ``small`` and >= 7.8 Hz (the paper's RTX 5090 figure) for ``paper``.
 ``--train-steps N`` also times N optimisation steps per config (sizing ``small``).
@@ -137,7 +138,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--configs", default="small,paper")
     parser.add_argument("--calls", type=int, default=30)
     parser.add_argument("--warmup", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch threads (default: the policies' inference default, 1)")
     parser.add_argument("--train-steps", type=int, default=0,
                         help="also time this many training steps per config")
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
@@ -146,8 +148,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     import torch
 
     from comani import __version__
+    from policies.common.runtime import set_inference_threads
 
-    torch.set_num_threads(args.threads)
+    args.threads = set_inference_threads(args.threads)
     load_before = os.getloadavg()
     rows = [time_config(name.strip(), args.calls, args.warmup)
             for name in args.configs.split(",") if name.strip()]

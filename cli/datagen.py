@@ -83,13 +83,14 @@ def generate(
     from rich.console import Console
 
     from comani.datagen.generate import FactorySpec, GenerationError, RunSettings, parts_dir
-    from comani.datagen.simgen import OPTIONAL_OBS_KEYS, config_from_dict
+    from comani.datagen.hdf5 import OPTIONAL_OBS
+    from comani.datagen.simgen import config_from_dict
 
     console = Console()
     extra_obs = [k.strip() for k in obs.split(",") if k.strip()]
-    unknown = sorted(set(extra_obs) - set(OPTIONAL_OBS_KEYS))
+    unknown = sorted(set(extra_obs) - set(OPTIONAL_OBS))
     if unknown:
-        _fail(f"unknown --obs {unknown}; choose from {', '.join(OPTIONAL_OBS_KEYS)}")
+        _fail(f"unknown --obs {unknown}; choose from {', '.join(OPTIONAL_OBS)}")
     if source is not None and not source.exists():
         _fail(f"--source {source} does not exist")
     try:
@@ -220,6 +221,37 @@ def verify(path: Path = typer.Argument(..., help="Dataset HDF5 file."),
                   + (f"; {len(problems)} layout problems" if problems else ""))
     if failures or problems:
         raise typer.Exit(code=1)
+
+
+@dataset_app.command("add-obs")
+def add_obs(path: Path = typer.Argument(..., help="Dataset HDF5 file (left unchanged)."),
+            obs: str = typer.Option(..., "--obs", help="Keys to render: rgb,depth,scene_points."),
+            out: Path = typer.Option(..., "--out", "-o", help="Where to write the copy."),
+            per_task: int | None = typer.Option(None, "--per-task", min=1,
+                                                help="Keep only the first N demos of each task."),
+            image_size: int | None = typer.Option(None, "--image-size", min=16,
+                                                  help="Image side (default: the dataset's)."),
+            ) -> None:
+    """Render extra observations (images, scene points) from the stored states into a copy."""
+    from rich.console import Console
+    from rich.progress import Progress
+
+    from comani.datagen.hdf5 import DatasetError, open_dataset
+    from comani.datagen.observations import add_observations, select_demos
+
+    console = Console()
+    keys = [k.strip() for k in obs.split(",") if k.strip()]
+    try:
+        with open_dataset(path) as ds:
+            total = len(select_demos(ds, per_task))
+        with Progress(*Progress.get_default_columns(), console=console) as progress:
+            bar = progress.add_task("rendering", total=total)
+            report = add_observations(path, out, keys, per_task=per_task, image_size=image_size,
+                                      on_demo=lambda _: progress.advance(bar))
+    except (DatasetError, ValueError) as exc:
+        _fail(str(exc))
+    console.print(f"[green]{report.demos} demos ({report.steps} steps) with "
+                  f"{', '.join(report.keys)} -> {report.out}")
 
 
 def register(app: typer.Typer) -> None:

@@ -142,3 +142,25 @@ def test_cli_replay_lists_picks_and_exports(tmp_path: Path) -> None:
     assert "has no replay" in str(missing.exception)
     beyond = runner.invoke(cli_app(), ["replay", str(tmp_path), "--episode", "99"])
     assert "out of range" in str(beyond.exception)
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_real_sim_failure_replay_exports(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The documented user path: a policy by import path that fails (examples/hover.py), its
+    replay kept by --record failures, then `comani replay -e K --export` to mp4 and png."""
+    pytest.importorskip("mujoco")
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1]))  # examples/
+    evaluate("examples.hover:make_policy", "mod", tasks="0", trials=1, max_steps=30,
+             record="failures", out_dir=tmp_path, progress=False)
+    (record,) = read_episodes(tmp_path / EPISODES_FILE)
+    assert record["result"]["success"] is False
+    assert record["replay"] == f"{REPLAYS_DIR}/mod-00-init0.rrd"
+    runner = CliRunner()
+    for name in ("failure.mp4", "failure.png"):
+        done = runner.invoke(cli_app(), ["replay", str(tmp_path), "--episode", "0",
+                                         "--export", str(tmp_path / name)])
+        assert done.exit_code == 0, done.output
+    video = cv2.VideoCapture(str(tmp_path / "failure.mp4"))
+    assert video.get(cv2.CAP_PROP_FRAME_COUNT) == 31  # the initial frame and 30 steps
+    assert cv2.imread(str(tmp_path / "failure.png")) is not None

@@ -249,13 +249,6 @@ def test_workers_1_and_2_give_identical_records(tmp_path: Path) -> None:
     assert any(successes) and not all(successes)  # the comparison is not trivially equal
 
 
-def test_ray_backend_gives_the_same_records(tmp_path: Path) -> None:
-    pytest.importorskip("ray")
-    run_fake(tmp_path / "local", variant="noisy")
-    run_fake(tmp_path / "ray", variant="noisy", backend="ray", workers=2)
-    assert records_by_key(tmp_path / "local") == records_by_key(tmp_path / "ray")
-
-
 def test_missing_ray_names_the_extra() -> None:
     try:
         import ray  # noqa: F401

@@ -31,6 +31,7 @@ import numpy as np
 from comani.datagen.generate import Slot, SlotResult
 from comani.datagen.hdf5 import (
     OBJECT_NAMES,
+    OPTIONAL_OBS,
     REQUIRED_OBS,
     Dataset,
     DatasetWriter,
@@ -56,8 +57,6 @@ from comani.tasks import Entity, Suite, Task
 
 #: Observation keys computed by perception (on top of proprioception) for every demo.
 POINT_KEYS = ("actor_points", "patient_points", "target_points", "cam_extrinsics")
-#: Names accepted by ``--obs`` for the optional arrays.
-OPTIONAL_OBS_KEYS = ("rgb", "depth", "scene_points")
 #: Seed streams: evaluation scenes are drawn by ``comani scenes`` from small seeds (0 by
 #: default); scene seeds here are hashed from these stream ids, so they never coincide.
 GENERATION_STREAM = 7_000_001
@@ -219,7 +218,7 @@ class MimicGenFactory:
 
         self.suite = Suite.parse(suite)
         self.parts = Path(parts)
-        self.optional_obs = tuple(k for k in obs_keys if k in OPTIONAL_OBS_KEYS)
+        self.optional_obs = tuple(k for k in obs_keys if k in OPTIONAL_OBS)
         self.source_path = Path(source_path) if source_path else None
         self.num_sources = int(num_sources)
         self.config = config_from_dict(config or {})

@@ -31,6 +31,19 @@ def demo_task(demo: Demo) -> Task:
     return get_task(suite, PaperIndex(suite, int(meta["paper_index"])))
 
 
+def dataset_env(dataset: Dataset, **overrides: Any) -> Any:
+    """A CoMani env built from the dataset's ``env_args`` (the scene its states fit)."""
+    from comani.sim.env import make_env
+
+    kwargs = dataset.env_args.get("env_kwargs", {})
+    suite = kwargs.get("suite") or dataset.meta.get("suite", "mod")
+    if suite == Suite.SEQ.value:
+        suite = Suite.MOD.value
+    settings = {"control": kwargs.get("control", "absolute"),
+                "image_size": int(kwargs.get("image_size", 128)), **overrides}
+    return make_env(suite, **settings)
+
+
 class ReplayChecker:
     """Owns one env; replays demos of the suite it was built for."""
 
@@ -39,14 +52,7 @@ class ReplayChecker:
 
     @classmethod
     def for_dataset(cls, dataset: Dataset) -> ReplayChecker:
-        from comani.sim.env import make_env
-
-        kwargs = dataset.env_args.get("env_kwargs", {})
-        suite = kwargs.get("suite") or dataset.meta.get("suite", "mod")
-        if suite == Suite.SEQ.value:
-            suite = Suite.MOD.value
-        return cls(make_env(suite, control=kwargs.get("control", "absolute"),
-                            image_size=int(kwargs.get("image_size", 128))))
+        return cls(dataset_env(dataset))
 
     def replay(self, demo: Demo) -> ReplayResult:
         import mujoco

@@ -8,6 +8,9 @@ owns one :class:`EpisodeWorker` (one policy, one env) for its whole life.
 from __future__ import annotations
 
 import multiprocessing
+import os
+import threading
+import time
 from collections.abc import Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -45,6 +48,24 @@ class InProcessBackend:
 
 # One worker per pool process, built on that process's first episode.
 _PROCESS_WORKER: EpisodeWorker | None = None
+#: How often a pool process checks that the evaluation that started it is still alive.
+PARENT_POLL_S = 1.0
+
+
+def _exit_with_parent(parent_pid: int) -> None:
+    """Pool initializer: end this worker when its parent dies.
+
+    ``kill -9`` of the ``comani evaluate`` process alone (not its process group) would
+    otherwise leave every pool worker blocked on the task queue for ever, holding its env
+    (about 1 GB each); the rerun that resumes the run would start N more.
+    """
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(PARENT_POLL_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="comani-parent-watch", daemon=True).start()
 
 
 def _run_in_process(config: WorkerConfig, spec: EpisodeSpec) -> Outcome:
@@ -62,7 +83,8 @@ class ProcessPoolBackend:
     def __init__(self, config: WorkerConfig, workers: int) -> None:
         self.config = config
         self.pool = ProcessPoolExecutor(max_workers=workers,
-                                        mp_context=multiprocessing.get_context(START_METHOD))
+                                        mp_context=multiprocessing.get_context(START_METHOD),
+                                        initializer=_exit_with_parent, initargs=(os.getpid(),))
 
     def run(self, specs: Sequence[EpisodeSpec]) -> Iterator[tuple[EpisodeSpec, Outcome]]:
         futures: dict[Future[Outcome], EpisodeSpec] = {

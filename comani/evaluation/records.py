@@ -4,6 +4,10 @@ A run directory holds ``run.json`` (the run's identity and its latest configurat
 ``episodes.jsonl`` (one JSON line per finished episode, appended as each one finishes). Records
 are append-only and flushed to disk one by one, so ``kill -9`` loses at most the episode in
 flight and at worst leaves a truncated last line, which the writer cuts off before it appends.
+
+``python -m comani.evaluation.records RUN_A RUN_B`` checks that two run directories hold the
+same episodes with the same records (timings aside), e.g. a local and a Ray run, or a resumed
+run and an uninterrupted one.
 """
 
 from __future__ import annotations
@@ -12,6 +16,7 @@ import hashlib
 import json
 import math
 import os
+import sys
 from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -26,6 +31,8 @@ REPLAYS_DIR = "replays"
 RECORD_SCHEMA = 1
 #: run.json fields that must agree before a rerun may append to a directory.
 IDENTITY_FIELDS = ("policy", "checkpoint", "checkpoint_sha256", "variant", "suite")
+#: Record fields (at any depth) that legitimately differ between two plays of one episode.
+VOLATILE_FIELDS = frozenset({"wall_time"})
 
 
 class RunConflictError(ValueError):
@@ -206,3 +213,77 @@ def _json_default(value: Any) -> Any:
         return os.fspath(value)
     raise TypeError(f"cannot write {type(value).__name__} to a JSON record")
 
+
+
+def comparable(record: Any, ignore: frozenset[str] = VOLATILE_FIELDS) -> Any:
+    """A record without the fields in ``ignore`` at any depth (by default its timings)."""
+    if isinstance(record, Mapping):
+        return {k: comparable(v, ignore) for k, v in record.items() if k not in ignore}
+    if isinstance(record, list):
+        return [comparable(v, ignore) for v in record]
+    return record
+
+
+def compare_runs(run_a: str | os.PathLike[str], run_b: str | os.PathLike[str],
+                 ignore: frozenset[str] = VOLATILE_FIELDS) -> list[str]:
+    """How two run directories' ``episodes.jsonl`` differ, one line per problem; ``[]`` when
+    both hold the same set of episodes, each once, with equal records (``ignore`` aside).
+
+    Records are matched by :class:`EpisodeKey`, so their order (completion order with several
+    workers) does not matter.
+    """
+    problems: list[str] = []
+    runs = []
+    for run in (Path(run_a), Path(run_b)):
+        keyed: dict[EpisodeKey, Any] = {}
+        for record in read_episodes(run / EPISODES_FILE):
+            key = EpisodeKey.of(record)
+            if key in keyed:
+                problems.append(f"{run}: {_describe(key)} is recorded more than once")
+            keyed[key] = comparable(record, ignore)
+        runs.append(keyed)
+    a, b = runs
+    for key in sorted(a.keys() - b.keys()):
+        problems.append(f"{_describe(key)} only in {run_a}")
+    for key in sorted(b.keys() - a.keys()):
+        problems.append(f"{_describe(key)} only in {run_b}")
+    for key in sorted(a.keys() & b.keys()):
+        problems.extend(f"{_describe(key)}: {path}" for path in _differences(a[key], b[key]))
+    return problems
+
+
+def _describe(key: EpisodeKey) -> str:
+    return f"{key.suite} code:{key.code_id} init {key.init_index} {key.switch}"
+
+
+def _differences(a: Any, b: Any, path: str = "") -> list[str]:
+    """Where two JSON values differ, as ``path: a != b`` lines."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for name in sorted(a.keys() | b.keys()):
+            where = f"{path}.{name}" if path else name
+            if name not in a or name not in b:
+                out.append(f"{where} present in one run only")
+            else:
+                out.extend(_differences(a[name], b[name], where))
+        return out
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        return [line for i, (x, y) in enumerate(zip(a, b, strict=True))
+                for line in _differences(x, y, f"{path}[{i}]")]
+    return [] if a == b else [f"{path}: {_short(a)} != {_short(b)}"]
+
+
+def _short(value: Any) -> str:
+    text = json.dumps(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 3:
+        sys.exit("usage: python -m comani.evaluation.records RUN_A RUN_B")
+    found = compare_runs(sys.argv[1], sys.argv[2])
+    for line in found:
+        print(line)
+    count = len(read_episodes(Path(sys.argv[1], EPISODES_FILE)))
+    print(f"{len(found)} differences" if found else f"{count} episodes agree (timings aside)")
+    sys.exit(1 if found else 0)

@@ -412,21 +412,26 @@ def train_baseline(policy: str, model_cls: type[BaselineModel], presets: Mapping
 def load_baseline(policy: str, model_cls: type[BaselineModel], presets: Mapping[str, Any],
                   config_cls: type[BaselineConfig], checkpoint: Any = None,
                   variant: str | None = None, config: str = "small",
-                  device: str = "cpu", **unknown: Any) -> BaselinePolicy:
+                  device: str = "cpu", threads: int | None = None,
+                  **unknown: Any) -> BaselinePolicy:
     """A :class:`BaselinePolicy` from a checkpoint (file or training directory).
 
     Without a checkpoint it builds an *untrained* model with identity normalisation, which is
-    only good for wiring checks (the evaluator, the server), and says so.
+    only good for wiring checks (the evaluator, the server), and says so. ``threads``: torch
+    threads (default 1 per process, see policies.common.runtime).
     """
     import warnings
 
+    from policies.common.runtime import set_inference_threads
     from policies.common.training import load_checkpoint
+
+    set_inference_threads(threads)
 
     if variant:
         raise ValueError(f"{policy} has no variants (got {variant!r})")
     if unknown:
         raise ValueError(f"{policy} does not take {sorted(unknown)}; its options are config "
-                         "(tiny/small/paper, untrained models only) and device")
+                         "(tiny/small/paper, untrained models only), device and threads")
     if checkpoint is None:
         warnings.warn(f"{policy}: no checkpoint given, using an UNTRAINED model (wiring checks "
                       "only); pass checkpoint=PATH for real results", stacklevel=3)

@@ -47,11 +47,15 @@ def load_model(checkpoint: str | Path) -> GraphPointModel:
 
 def make_policy(checkpoint: str | Path | None = None, variant: str | None = None,
                 seed: int = 0, device: str = "cpu", config: str | None = None,
-                **overrides: Any) -> GraphPointPolicy:
+                threads: int | None = None, **overrides: Any) -> GraphPointPolicy:
     """A :class:`GraphPointPolicy`; ``variant`` must match the checkpoint's when both are given.
 
     Without a checkpoint and without ``config`` this is the shipped checkpoint (full variant).
+    ``threads`` is the torch thread count (default 1 per process, see policies.common.runtime).
     """
+    from policies.common.runtime import set_inference_threads
+
+    set_inference_threads(threads)
     if checkpoint is None and config is None:
         if variant is not None:
             raise ValueError(

@@ -97,7 +97,7 @@ class GraphPointConfig:
 CONFIGS: dict[str, GraphPointConfig] = {
     "paper": GraphPointConfig(),
     "small": GraphPointConfig(d_model=128, n_heads=4, enc_layers=4, dec_layers=2, n_points=16,
-                              batch_size=16, steps=15_000, lr=3e-4, threads=2, name="small"),
+                              batch_size=16, steps=15_000, lr=3e-4, threads=1, name="small"),
     "tiny": GraphPointConfig(d_model=32, n_heads=2, enc_layers=2, dec_layers=1, n_obs=4,
                              n_points=8, n_cls=2, text_encoder="fake", batch_size=8, steps=200,
                              lr=1e-3, warmup_steps=0, save_every=100, threads=1, name="tiny"),
