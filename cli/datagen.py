@@ -254,6 +254,31 @@ def add_obs(path: Path = typer.Argument(..., help="Dataset HDF5 file (left uncha
                   f"{', '.join(report.keys)} -> {report.out}")
 
 
+@dataset_app.command("export-lerobot")
+def export_lerobot_cmd(path: Path = typer.Argument(..., help="Dataset HDF5 file."),
+                       out: Path = typer.Option(..., "--out", "-o",
+                                                help="New folder for the LeRobot dataset."),
+                       ) -> None:
+    """Write the dataset in the LeRobot v2.0 layout (parquet per episode; no images)."""
+    from rich.console import Console
+    from rich.progress import Progress
+
+    from comani.datagen.hdf5 import DatasetError, open_dataset
+    from comani.datagen.lerobot import export_lerobot
+
+    console = Console()
+    try:
+        with open_dataset(path) as ds:
+            total = len(ds.names)
+        with Progress(*Progress.get_default_columns(), console=console) as progress:
+            bar = progress.add_task("exporting", total=total)
+            info = export_lerobot(path, out, on_episode=lambda _: progress.advance(bar))
+    except (DatasetError, FileExistsError) as exc:
+        _fail(str(exc))
+    console.print(f"[green]{info['total_episodes']} episodes, {info['total_frames']} frames, "
+                  f"{info['total_tasks']} tasks -> {out}")
+
+
 def register(app: typer.Typer) -> None:
     app.command("generate")(generate)
     app.add_typer(dataset_app, name="dataset")

@@ -21,6 +21,8 @@ from comani.sim.assets import object_xml, shrink_textures
 from comani.tasks.vocabulary import SCENE_OBJECTS, Entity
 
 #: Table top height (world z of the surface) and size; the robot base sits at x = -0.56.
+#: Policy/controller rate (robosuite ``control_freq``); 25 physics steps of 2 ms each.
+CONTROL_HZ = 20
 TABLE_FULL_SIZE = (0.8, 1.2, 0.05)
 TABLE_OFFSET = (0.0, 0.0, 0.8)
 TABLE_TOP_Z = TABLE_OFFSET[2]
@@ -115,7 +117,7 @@ def make_robosuite_env(control: str = "absolute", seed: int = 0, camera: CameraS
                 use_camera_obs=False,
                 has_renderer=False,
                 has_offscreen_renderer=False,
-                control_freq=20,
+                control_freq=CONTROL_HZ,
                 lite_physics=True,
                 horizon=10**9,
                 ignore_done=True,
