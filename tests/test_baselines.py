@@ -266,3 +266,24 @@ def test_unknown_options_and_variants_are_refused(dataset_path: Path, tmp_path: 
     with pytest.raises(ValueError, match="no variants"):
         _package("act").train([dataset_path], config="tiny", steps=1, out_dir=tmp_path,
                               variant="no_roles")
+
+
+def test_point_policy_tracks_decode_to_the_commanded_actions(dataset_path: Path) -> None:
+    """Point Policy learns the keypoints of the commanded poses: their rigid fit is the dataset's
+    action, even where the command leads the observed TCP (as the OSC's targets do)."""
+    from policies.baselines.point_policy.modeling_point_policy import keypoints_to_actions
+
+    model, batch = _model_and_batch("point_policy", dataset_path)
+    batch["future"]["actions"][..., :3] += torch.tensor([0.03, -0.02, 0.01])  # a lead
+    points = model.command_keypoints(batch).double().numpy()
+    cam_to_world = batch["obs"]["cam_extrinsics"][:, -1].double().numpy()
+    poses = keypoints_to_actions(points, cam_to_world)
+    actions = batch["future"]["actions"][:, : model.config.horizon].double()
+    np.testing.assert_allclose(poses[..., :3], actions[..., :3].numpy(), atol=1e-5)
+    np.testing.assert_allclose(rotvec_to_matrix(torch.as_tensor(poses[..., 3:6])).numpy(),
+                               rotvec_to_matrix(actions[..., 3:6]).numpy(), atol=1e-5)
+    # the fingertips keep the observed opening
+    observed = batch["future"]["actor_points"][:, : model.config.horizon].double().numpy()
+    np.testing.assert_allclose(np.linalg.norm(points[..., 3, :] - points[..., 4, :], axis=-1),
+                               np.linalg.norm(observed[..., 3, :] - observed[..., 4, :], axis=-1),
+                               atol=1e-5)

@@ -9,6 +9,12 @@ position), and the executable TCP pose at each future step is the least-squares 
 predicted keypoints (:func:`comani.sim.keypoints.pose_from_keypoints`), moved to the world frame
 with the camera extrinsics.
 
+The future track a token learns is that keypoint on the *commanded* TCP pose (the dataset's
+absolute action), not where the keypoint was observed later: the operational-space controller
+trails its target (on generated CoMani-Mod data the TCP reaches a commanded position about four
+steps later; the command leads the TCP by 3.6 cm on average, up to 18 cm), so replaying observed
+future poses as commands would move the arm far more slowly than the demonstrations did.
+
 Point Policy tracks points found by segmentation; CoMani's oracle perception samples the points
 on each entity's mesh surface and keeps the same surface points for the whole episode, which
 stands in for the tracker's correspondences (see ``docs/baselines.md``).
@@ -23,13 +29,14 @@ import numpy as np
 import torch
 from torch import nn
 
-from comani.sim.keypoints import pose_from_keypoints
+from comani.sim.keypoints import pose_from_keypoints, reference_keypoints
 from comani.sim.rotations import matrix_to_rotvec
 from policies.baselines.base import (
     PROPRIO_KEYS,
     BaselineModel,
     fit_normalizer,
     last_frames,
+    rotvec_to_matrix,
 )
 from policies.baselines.point_policy.configuration_point_policy import PointPolicyConfig
 from policies.common.language import EmbeddingCache
@@ -37,6 +44,21 @@ from policies.common.normalization import FeatureStats, Normalizer
 
 NUM_ACTOR_POINTS = 6
 POINT_KEYS = ("actor_points", "patient_points", "target_points")
+
+
+def keypoints_to_actions(points: np.ndarray, cam_to_world: np.ndarray) -> np.ndarray:
+    """(B, H, 6, 3) camera-frame keypoints + (B, 4, 4) extrinsics -> (B, H, 6) world-frame TCP
+    position and axis-angle, each the least-squares rigid fit of one step's keypoints."""
+    world = (np.einsum("bij,bhkj->bhki", cam_to_world[:, :3, :3], points)
+             + cam_to_world[:, None, None, :3, 3])
+    b, h = world.shape[:2]
+    poses = np.empty((b, h, 6))
+    for i in range(b):
+        for j in range(h):
+            pos, rot, _opening = pose_from_keypoints(world[i, j])
+            poses[i, j, :3] = pos
+            poses[i, j, 3:6] = matrix_to_rotvec(rot)
+    return poses
 
 
 def stride_points(points: torch.Tensor, count: int) -> torch.Tensor:
@@ -48,6 +70,8 @@ def stride_points(points: torch.Tensor, count: int) -> torch.Tensor:
 
 
 class PointPolicyModel(BaselineModel):
+    #: 2: future tracks are the keypoints of the commanded poses (1 used the observed ones).
+    code_version = 2
     observation_keys = frozenset({*POINT_KEYS, "cam_extrinsics", *PROPRIO_KEYS})
     future_keys = ("actions", "actor_points")
 
@@ -117,11 +141,27 @@ class PointPolicyModel(BaselineModel):
         future = (current[:, :, None] + offsets).transpose(1, 2)
         return future, self.gripper_head(out[:, -1])
 
+    def command_keypoints(self, batch: Mapping[str, Any]) -> torch.Tensor:
+        """(B, H, 6, 3) keypoints of the future window's commanded TCP poses, in the camera
+        frame of the current observation. The fingertips use the observed future opening (the
+        pose is recovered from the rigid keypoints alone, the gripper from its own head)."""
+        horizon = self.config.horizon
+        actions = batch["future"]["actions"][:, :horizon].float().to(self.device)
+        observed = batch["future"]["actor_points"][:, :horizon].float().to(self.device)
+        opening = (observed[..., 3, :] - observed[..., 4, :]).norm(dim=-1)  # (B, H)
+        local = torch.as_tensor(reference_keypoints(0.0), dtype=torch.float32,
+                                device=self.device).expand(*opening.shape, 6, 3).clone()
+        local[..., 3, 1], local[..., 4, 1] = 0.5 * opening, -0.5 * opening
+        rot = rotvec_to_matrix(actions[..., 3:6])  # (B, H, 3, 3)
+        world = local @ rot.transpose(-1, -2) + actions[..., None, :3]
+        cam_to_world = batch["obs"]["cam_extrinsics"][:, -1].float().to(self.device)
+        offset = world - cam_to_world[:, None, None, :3, 3]
+        return offset @ cam_to_world[:, None, :3, :3]  # R^T (p - t), row vectors
+
     def compute_loss(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
         horizon = self.config.horizon
         future, gripper = self(batch)
-        target_points = self.normalizer.normalize(
-            "points", batch["future"]["actor_points"][:, :horizon].float().to(self.device))
+        target_points = self.normalizer.normalize("points", self.command_keypoints(batch))
         target_gripper = batch["future"]["actions"][:, :horizon, 6].float().to(self.device)
         point_loss = nn.functional.mse_loss(future, target_points)
         gripper_loss = nn.functional.mse_loss(gripper, target_gripper)
@@ -136,14 +176,7 @@ class PointPolicyModel(BaselineModel):
         future, gripper = self(batch)
         points = self.normalizer.unnormalize("points", future).double().cpu().numpy()
         cam_to_world = batch["obs"]["cam_extrinsics"][:, -1].double().cpu().numpy()  # (B, 4, 4)
-        world = (np.einsum("bij,bhkj->bhki", cam_to_world[:, :3, :3], points)
-                 + cam_to_world[:, None, None, :3, 3])
-        b, h = world.shape[:2]
-        actions = np.empty((b, h, 7))
-        for i in range(b):
-            for j in range(h):
-                pos, rot, _opening = pose_from_keypoints(world[i, j])
-                actions[i, j, :3] = pos
-                actions[i, j, 3:6] = matrix_to_rotvec(rot)
+        actions = np.empty((*points.shape[:2], 7))
+        actions[..., :6] = keypoints_to_actions(points, cam_to_world)
         actions[..., 6] = np.clip(gripper.double().cpu().numpy(), -1.0, 1.0)
         return actions
