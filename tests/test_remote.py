@@ -104,6 +104,14 @@ def test_two_workers_share_a_server_with_a_policy_per_connection(tmp_path: Path)
     with PolicyServer(factory, port=0) as running:
         evaluate("remote", "mod", out_dir=tmp_path / "remote", workers=2,
                  policy_kwargs={"url": f"ws://127.0.0.1:{running.port}"}, **common)
+        # a worker holds one connection; under load one worker may finish every episode
+        # before the other connects, so the evaluation opened one or two
+        assert 1 <= len(built) <= 2
+        before = len(built)
+        clients = [RemotePolicy(f"ws://127.0.0.1:{running.port}") for _ in range(2)]
+        for client in clients:
+            client.reset(TASK.instruction, TASK.subtasks[0])
+        assert len(built) == before + 2  # one policy per connection, never shared
     evaluate("comani.evaluation.fakes:make_policy", "mod", out_dir=tmp_path / "local", **common)
 
     def results(run: str) -> list[Any]:
@@ -112,7 +120,6 @@ def test_two_workers_share_a_server_with_a_policy_per_connection(tmp_path: Path)
                 for r in sorted(records, key=lambda r: (r["code_id"], r["init_index"]))]
 
     assert results("remote") == results("local")
-    assert len(built) == 2  # one policy per connection, i.e. per worker
     assert read_episodes(tmp_path / "remote" / EPISODES_FILE)[0]["policy"] == "remote"
 
 
