@@ -13,20 +13,8 @@ from typing import Any
 
 import pytest
 
-from comani.evaluation import fakes
 from comani.evaluation.records import EPISODES_FILE, compare_runs, read_episodes
-from comani.evaluation.runner import evaluate
-
-FAKE_POLICY = "comani.evaluation.fakes:make_policy"
-REPO = Path(__file__).resolve().parents[1]
-
-
-def run_fake(out: Path, **options: Any):
-    kwargs: dict[str, Any] = dict(tasks="0-2", trials=4, out_dir=out, progress=False,
-                                  env_factory=fakes.make_env, episode_fn=fakes.run_episode)
-    kwargs.update(options)
-    return evaluate(kwargs.pop("policy", FAKE_POLICY), kwargs.pop("suite", "mod"), **kwargs)
-
+from tests.test_runner import FAKE_POLICY, REPO, run_fake
 
 # ------------------------------------------------------------------------------ compare_runs
 
