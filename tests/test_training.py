@@ -57,7 +57,11 @@ def test_windows_clamp_at_demo_edges(act_file: Path) -> None:
         raw = f[f"data/{name}/obs/actor_points"][()]
         actions = f[f"data/{name}/actions"][()]
     np.testing.assert_array_equal(sample["obs"]["actor_points"][0], raw[0])
-    np.testing.assert_array_equal(sample["future"]["actions"], actions[2:7])
+    # commands from the current step on, observations from the next step on
+    np.testing.assert_array_equal(sample["future"]["actions"], actions[1:6])
+    future_obs = WindowDataset(act_file, obs_keys=[], future_keys=["actor_points"], horizon=5)[1]
+    np.testing.assert_array_equal(future_obs["future"]["actor_points"], raw[2:7])
+    assert ds.future_frames(0, LENGTH - 2, "actions").tolist() == [LENGTH - 2] + [LENGTH - 1] * 4
     strided = WindowDataset(act_file, obs_keys=["actor_points"], n_obs=3, obs_stride=4)
     assert strided.window_frames(0, 9)[0].tolist() == [1, 5, 9]
     assert strided[9]["obs_is_pad"].tolist() == [False, False, False]

@@ -32,6 +32,7 @@ import torch
 from comani.protocol import ACTION_DIM
 from comani.sim.rotations import matrix_to_rotvec
 from comani.tasks.registry import Subtask
+from policies.common.keypoints import rotvec_to_matrix
 from policies.common.language import EmbeddingCache, get_text_encoder
 from policies.common.normalization import FeatureStats, Normalizer
 
@@ -101,19 +102,6 @@ def pick_config(presets: Mapping[str, ConfigT], name: str | ConfigT,
 # --------------------------------------------------------------------------------------------
 # Rotations (torch, batched) and the action / proprio encodings
 # --------------------------------------------------------------------------------------------
-
-
-def rotvec_to_matrix(axis_angle: torch.Tensor) -> torch.Tensor:
-    """Rodrigues' formula, (..., 3) -> (..., 3, 3); exact at zero angle."""
-    angle = axis_angle.norm(dim=-1, keepdim=True)
-    axis = axis_angle / angle.clamp_min(1e-8)
-    x, y, z = axis.unbind(-1)
-    zero = torch.zeros_like(x)
-    cross = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1)
-    cross = cross.view(*axis.shape[:-1], 3, 3)
-    sin, cos = angle.sin()[..., None], angle.cos()[..., None]
-    eye = torch.eye(3, dtype=axis_angle.dtype, device=axis_angle.device)
-    return eye + sin * cross + (1 - cos) * (cross @ cross)
 
 
 def quat_wxyz_to_matrix(quat: torch.Tensor) -> torch.Tensor:

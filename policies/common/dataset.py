@@ -2,10 +2,12 @@
 
 Every learned policy trains on the same windows, so they are cut here once: at step ``t`` of a
 demo, observation frames ``t-(n_obs-1)*stride .. t`` (clamped at 0), future frames
-``t+1 .. t+horizon`` (clamped at ``T-1``), the frame where the active subtask started (GraphPoint's
-rotate reference), the progress label and the task's identity and language. A model picks the
-arrays it needs by name; names are dataset paths inside a demo (``actions``) or observation keys
-(``actor_points`` for ``obs/actor_points``).
+``t+1 .. t+horizon`` (clamped at ``T-1``) except for ``actions``, whose window is
+``t .. t+horizon-1`` (the commands issued from observation ``t`` on: ``actions[t]`` is what the
+robot was told to do on seeing frame ``t``, and frame ``t+1`` is its result), the frame where
+the active subtask started (GraphPoint's rotate reference), the progress label and the task's
+identity and language. A model picks the arrays it needs by name; names are dataset paths
+inside a demo (``actions``) or observation keys (``actor_points`` for ``obs/actor_points``).
 
 Small arrays are loaded into memory; large ones (``rgb``, ``depth``, ``scene_points``) can be
 read per sample with ``lazy_keys``, so image baselines do not need the whole file in RAM.
@@ -27,6 +29,8 @@ from torch.utils.data import Dataset
 
 from comani.tasks import PaperIndex, Split, Suite, get_task
 
+#: Arrays whose future window starts at the current step (they are issued, not observed).
+COMMAND_KEYS = frozenset({"actions"})
 #: Top-level arrays of a demo group; any other name is looked up under ``obs/``.
 TOP_LEVEL_KEYS = frozenset({"actions", "states", "rewards", "dones"})
 
@@ -188,14 +192,20 @@ class WindowDataset(Dataset):
         future = t + np.arange(1, self.horizon + 1)
         return np.clip(obs, 0, last), np.clip(future, 0, last)
 
+    def future_frames(self, demo: int, t: int, key: str) -> np.ndarray:
+        """Future frame indices of ``key``: commands start at ``t``, observations at ``t+1``."""
+        first = t if key in COMMAND_KEYS else t + 1
+        return np.clip(first + np.arange(self.horizon), 0, self.demos[demo].length - 1)
+
     def __getitem__(self, item: int) -> dict[str, Any]:
         demo, t = (int(v) for v in self._index[item])
         info = self.demos[demo]
-        obs_frames, future_frames = self.window_frames(demo, t)
+        obs_frames = self.window_frames(demo, t)[0]
         start = np.array([info.subtask_start(t)])
         sample: dict[str, Any] = {
             "obs": {k: self._frames(demo, k, obs_frames) for k in self.obs_keys},
-            "future": {k: self._frames(demo, k, future_frames) for k in self.future_keys},
+            "future": {k: self._frames(demo, k, self.future_frames(demo, t, k))
+                       for k in self.future_keys},
             "start": {k: self._frames(demo, k, start)[0] for k in self.start_keys},
             "obs_is_pad": t - self.obs_stride * np.arange(self.n_obs - 1, -1, -1) < 0,
             "future_is_pad": t + np.arange(1, self.horizon + 1) > info.length - 1,

@@ -31,6 +31,7 @@ from torch.nn import functional as F
 
 from comani.sim.rotations import matrix_to_rotvec, quat_to_matrix, rotvec_to_matrix
 from comani.tasks.registry import Subtask
+from policies.common.keypoints import commanded_keypoints
 from policies.common.language import EmbeddingCache
 from policies.common.normalization import Normalizer
 from policies.graphpoint.configuration_graphpoint import GraphPointConfig
@@ -41,7 +42,8 @@ TCP_KEYPOINT = 5
 #: Chain edges of the global graph (both directions): actor-patient and patient-target.
 CHAIN_EDGES = frozenset({(ACTOR, PATIENT), (PATIENT, ACTOR), (PATIENT, TARGET), (TARGET, PATIENT)})
 #: Observation arrays GraphPoint reads from a dataset window.
-OBS_KEYS = ("actor_points", "patient_points", "target_points", "eef_pos", "eef_quat")
+OBS_KEYS = ("actor_points", "patient_points", "target_points", "eef_pos", "eef_quat",
+            "cam_extrinsics")
 
 
 # ------------------------------------------------------------------------------------------
@@ -266,7 +268,7 @@ class GraphPointModel(nn.Module):
     """Encoder + flow decoder + progress head; ``compute_loss`` for the shared training loop."""
 
     #: Bump when parameters change meaning, so old checkpoints are refused clearly.
-    code_version = 1
+    code_version = 2  # v2: trained on commanded (not observed) future keypoints
 
     def __init__(self, config: GraphPointConfig, language: EmbeddingCache,
                  normalizer: Normalizer | None = None) -> None:
@@ -361,13 +363,18 @@ class GraphPointModel(nn.Module):
 
     def trajectory_target(self, obs: Mapping[str, torch.Tensor],
                           future: Mapping[str, torch.Tensor], tcp: torch.Tensor) -> torch.Tensor:
-        """(B, H, target_dim): future keypoints (TCP-relative) + gripper, or Cartesian deltas."""
+        """(B, H, target_dim): the keypoints of the commanded future poses (TCP-relative) +
+        gripper, or Cartesian deltas. Commanded, not observed: the controller trails its target,
+        and the predicted keypoints are sent back as commands (see
+        :func:`policies.common.keypoints.commanded_keypoints`)."""
         actions = future["actions"].float()
         if self.config.output == "delta":
             deltas = delta_targets(actions.cpu().numpy(), obs["eef_pos"][:, -1].cpu().numpy(),
                                    obs["eef_quat"][:, -1].cpu().numpy())
             return torch.as_tensor(deltas, dtype=torch.float32, device=actions.device)
-        keypoints = tcp_relative(future["actor_points"].float(), tcp)
+        commanded = commanded_keypoints(actions, future["actor_points"],
+                                        obs["cam_extrinsics"][:, -1])
+        keypoints = tcp_relative(commanded, tcp)
         return torch.cat([keypoints.flatten(2), actions[..., 6:7]], dim=-1)
 
     def normalize_points(self, geo: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

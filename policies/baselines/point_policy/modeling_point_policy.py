@@ -10,10 +10,8 @@ predicted keypoints (:func:`comani.sim.keypoints.pose_from_keypoints`), moved to
 with the camera extrinsics.
 
 The future track a token learns is that keypoint on the *commanded* TCP pose (the dataset's
-absolute action), not where the keypoint was observed later: the operational-space controller
-trails its target (on generated CoMani-Mod data the TCP reaches a commanded position about four
-steps later; the command leads the TCP by 3.6 cm on average, up to 18 cm), so replaying observed
-future poses as commands would move the arm far more slowly than the demonstrations did.
+absolute action), not where the keypoint was observed later
+(:func:`policies.common.keypoints.commanded_keypoints` says why).
 
 Point Policy tracks points found by segmentation; CoMani's oracle perception samples the points
 on each entity's mesh surface and keeps the same surface points for the whole episode, which
@@ -29,16 +27,16 @@ import numpy as np
 import torch
 from torch import nn
 
-from comani.sim.keypoints import pose_from_keypoints, reference_keypoints
+from comani.sim.keypoints import pose_from_keypoints
 from comani.sim.rotations import matrix_to_rotvec
 from policies.baselines.base import (
     PROPRIO_KEYS,
     BaselineModel,
     fit_normalizer,
     last_frames,
-    rotvec_to_matrix,
 )
 from policies.baselines.point_policy.configuration_point_policy import PointPolicyConfig
+from policies.common.keypoints import commanded_keypoints
 from policies.common.language import EmbeddingCache
 from policies.common.normalization import FeatureStats, Normalizer
 
@@ -142,21 +140,12 @@ class PointPolicyModel(BaselineModel):
         return future, self.gripper_head(out[:, -1])
 
     def command_keypoints(self, batch: Mapping[str, Any]) -> torch.Tensor:
-        """(B, H, 6, 3) keypoints of the future window's commanded TCP poses, in the camera
-        frame of the current observation. The fingertips use the observed future opening (the
-        pose is recovered from the rigid keypoints alone, the gripper from its own head)."""
+        """(B, H, 6, 3) keypoints of the future window's commanded TCP poses."""
         horizon = self.config.horizon
-        actions = batch["future"]["actions"][:, :horizon].float().to(self.device)
-        observed = batch["future"]["actor_points"][:, :horizon].float().to(self.device)
-        opening = (observed[..., 3, :] - observed[..., 4, :]).norm(dim=-1)  # (B, H)
-        local = torch.as_tensor(reference_keypoints(0.0), dtype=torch.float32,
-                                device=self.device).expand(*opening.shape, 6, 3).clone()
-        local[..., 3, 1], local[..., 4, 1] = 0.5 * opening, -0.5 * opening
-        rot = rotvec_to_matrix(actions[..., 3:6])  # (B, H, 3, 3)
-        world = local @ rot.transpose(-1, -2) + actions[..., None, :3]
-        cam_to_world = batch["obs"]["cam_extrinsics"][:, -1].float().to(self.device)
-        offset = world - cam_to_world[:, None, None, :3, 3]
-        return offset @ cam_to_world[:, None, :3, :3]  # R^T (p - t), row vectors
+        future = batch["future"]
+        return commanded_keypoints(future["actions"][:, :horizon].to(self.device),
+                                   future["actor_points"][:, :horizon].to(self.device),
+                                   batch["obs"]["cam_extrinsics"][:, -1].to(self.device))
 
     def compute_loss(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
         horizon = self.config.horizon
