@@ -179,6 +179,16 @@ def test_flow_sampling_shapes_and_seeded_determinism(data: Path) -> None:
     torch.testing.assert_close(first, draw(7))
     assert not torch.allclose(first, draw(8))
 
+    # the sampler's per-call caching (memory keys/values, all steps' conditioning at once)
+    # integrates the same flow as the training-time velocity, one Euler step at a time
+    steps = model.config.flow_steps
+    z = torch.randn(first.shape, generator=torch.Generator().manual_seed(7))
+    with torch.no_grad():
+        for i in range(steps):
+            tau = torch.full((z.shape[0],), 1.0 - i / steps)
+            z = z - model.velocity(z, tau, geo["actor"].flatten(2), memory, ok, lang) / steps
+    torch.testing.assert_close(first, z, rtol=1e-4, atol=1e-5)
+
 
 def test_language_variants_condition_on_the_right_words(data: Path) -> None:
     task_on = {"action": ["put"], "modifier": ["on"], "instruction": ["Put the bowl on the plate."]}

@@ -169,12 +169,18 @@ class Attention(nn.Module):
         self.kv = nn.Linear(dim, 2 * dim)
         self.out = nn.Linear(dim, dim)
 
+    def keys_values(self, context: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-head keys and values of ``context`` (reusable while the context is fixed)."""
+        b, n, _ = context.shape
+        k, v = self.kv(context).view(b, n, 2, self.heads, -1).permute(2, 0, 3, 1, 4)
+        return k, v
+
     def forward(self, x: torch.Tensor, context: torch.Tensor | None = None,
-                mask: torch.Tensor | None = None) -> torch.Tensor:
-        context = x if context is None else context
+                mask: torch.Tensor | None = None,
+                kv: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         b, n, d = x.shape
         q = self.q(x).view(b, n, self.heads, -1).transpose(1, 2)
-        k, v = self.kv(context).view(b, context.shape[1], 2, self.heads, -1).permute(2, 0, 3, 1, 4)
+        k, v = kv if kv is not None else self.keys_values(x if context is None else context)
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
         return self.out(y.transpose(1, 2).reshape(b, n, d))
 
@@ -208,8 +214,13 @@ class AdaRMSNorm(nn.Module):
         nn.init.zeros_(self.mod.weight)
         nn.init.zeros_(self.mod.bias)
 
-    def forward(self, h: torch.Tensor, cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        gamma, beta, gate = self.mod(cond).unsqueeze(1).chunk(3, dim=-1)
+    def modulation(self, cond: torch.Tensor) -> torch.Tensor:
+        """(B, 1, 3 dim) [gamma; beta; gate] for condition ``cond`` (B, cond_dim)."""
+        return self.mod(cond).unsqueeze(1)
+
+    def forward(self, h: torch.Tensor, modulation: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        gamma, beta, gate = modulation.chunk(3, dim=-1)
         return (1 + gamma) * self.norm(h) + beta, gate
 
 
@@ -231,7 +242,13 @@ class EncoderBlock(nn.Module):
 
 class DecoderBlock(nn.Module):
     """Self-attention over trajectory steps, cross-attention to the memory, feed-forward; each
-    behind AdaRMSNorm with a gated residual."""
+    behind AdaRMSNorm with a gated residual.
+
+    The conditioning (``modulations``) and the memory's keys and values (``memory_kv``) are
+    separate calls because sampling reuses them: the memory is fixed for a whole policy call and
+    the flow times are known in advance, so each is computed once per call, not once per Euler
+    step (the decoder's small matrices make it bound by weight reads at batch size 1).
+    """
 
     def __init__(self, dim: int, heads: int, cond_dim: int, ff_mult: int) -> None:
         super().__init__()
@@ -242,13 +259,22 @@ class DecoderBlock(nn.Module):
         self.norm_ff = AdaRMSNorm(dim, cond_dim)
         self.ff = feed_forward(dim, ff_mult)
 
-    def forward(self, x: torch.Tensor, memory: torch.Tensor, cond: torch.Tensor,
-                self_mask: torch.Tensor, memory_mask: torch.Tensor) -> torch.Tensor:
-        h, gate = self.norm_self(x, cond)
+    def modulations(self, cond: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        return tuple(norm.modulation(cond)
+                     for norm in (self.norm_self, self.norm_cross, self.norm_ff))
+
+    def memory_kv(self, memory: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.cross_attn.keys_values(memory)
+
+    def forward(self, x: torch.Tensor, memory_kv: tuple[torch.Tensor, torch.Tensor],
+                modulations: tuple[torch.Tensor, ...], self_mask: torch.Tensor,
+                memory_mask: torch.Tensor) -> torch.Tensor:
+        mod_self, mod_cross, mod_ff = modulations
+        h, gate = self.norm_self(x, mod_self)
         x = x + gate * self.self_attn(h, mask=self_mask)
-        h, gate = self.norm_cross(x, cond)
-        x = x + gate * self.cross_attn(h, memory, mask=memory_mask)
-        h, gate = self.norm_ff(x, cond)
+        h, gate = self.norm_cross(x, mod_cross)
+        x = x + gate * self.cross_attn(h, mask=memory_mask, kv=memory_kv)
+        h, gate = self.norm_ff(x, mod_ff)
         return x + gate * self.ff(h)
 
 
@@ -444,31 +470,56 @@ class GraphPointModel(nn.Module):
 
     # -- decoder ---------------------------------------------------------------------------
 
+    def flow_condition(self, lang: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+        """(B, d) decoder condition from [l_act; l_mod] (B, 2d) and flow time tau (B,)."""
+        return self.dec_cond(torch.cat([lang, self.tau_mlp(
+            timestep_embedding(tau, self.config.d_model))], dim=-1))
+
+    def decode(self, z: torch.Tensor, history_tokens: torch.Tensor,
+               memory_kv: list[tuple[torch.Tensor, torch.Tensor]],
+               modulations: list[tuple[torch.Tensor, ...]], out_modulation: torch.Tensor,
+               memory_ok: torch.Tensor) -> torch.Tensor:
+        """Velocity (B, H, target_dim) from precomputed per-block memory keys/values and
+        conditioning (see :class:`DecoderBlock`)."""
+        x = torch.cat([history_tokens, self.future_in(z)], dim=1) + self.step_embed
+        for block, kv, mods in zip(self.decoder, memory_kv, modulations, strict=True):
+            x = block(x, kv, mods, self.decoder_mask, memory_ok)
+        h, _ = self.out_norm(x[:, history_tokens.shape[1]:], out_modulation)
+        return self.out(h)
+
     def velocity(self, z: torch.Tensor, tau: torch.Tensor, history: torch.Tensor,
                  memory: torch.Tensor, memory_ok: torch.Tensor,
                  lang: torch.Tensor) -> torch.Tensor:
         """Predicted flow velocity dz/dtau (B, H, target_dim) at noisy trajectory ``z``."""
-        cond = self.dec_cond(torch.cat([lang, self.tau_mlp(
-            timestep_embedding(tau, self.config.d_model))], dim=-1))
-        x = torch.cat([self.history_in(history), self.future_in(z)], dim=1) + self.step_embed
-        for block in self.decoder:
-            x = block(x, memory, cond, self.decoder_mask, memory_ok)
-        h, _ = self.out_norm(x[:, history.shape[1]:], cond)
-        return self.out(h)
+        cond = self.flow_condition(lang, tau)
+        return self.decode(z, self.history_in(history),
+                           [block.memory_kv(memory) for block in self.decoder],
+                           [block.modulations(cond) for block in self.decoder],
+                           self.out_norm.modulation(cond), memory_ok)
 
     @torch.no_grad()
     def sample(self, history: torch.Tensor, memory: torch.Tensor, memory_ok: torch.Tensor,
                lang: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Integrate the flow from noise at tau=1 to a trajectory at tau=0 (Euler steps)."""
+        """Integrate the flow from noise at tau=1 to a trajectory at tau=0 (Euler steps).
+
+        Same result as calling :meth:`velocity` per step; what does not change between steps
+        (history tokens, memory keys/values) is computed once, and the conditioning of all
+        steps in one batch.
+        """
         b, steps = history.shape[0], self.config.flow_steps
         z = torch.randn(b, self.config.horizon, self.config.target_dim, generator=generator,
                         device="cpu").to(history.device)
+        taus = 1.0 - torch.arange(steps, device=history.device) / steps
+        cond = self.flow_condition(lang.repeat(steps, 1), taus.repeat_interleave(b))
+        per_step = [[m.split(b) for m in block.modulations(cond)] for block in self.decoder]
+        out_mods = self.out_norm.modulation(cond).split(b)
+        history_tokens = self.history_in(history)
+        memory_kv = [block.memory_kv(memory) for block in self.decoder]
         for i in range(steps):
-            tau = torch.full((b,), 1.0 - i / steps, device=history.device)
-            z = z - self.velocity(z, tau, history, memory, memory_ok, lang) / steps
+            mods = [tuple(m[i] for m in block_mods) for block_mods in per_step]
+            z = z - self.decode(z, history_tokens, memory_kv, mods, out_mods[i],
+                                memory_ok) / steps
         return z
-
-    # -- training --------------------------------------------------------------------------
 
     def compute_loss(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
         cfg = self.config
