@@ -4,15 +4,19 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from comani.checkers.predicates import box_corners
 from comani.checkers.thresholds import THRESHOLDS
 from comani.experts import ENTITY_BOXES, make_policy
 from comani.experts.motion import TOP_DOWN, release_and_lift, top_down
 from comani.experts.scripted import (
+    GRASPS,
     PUSH_MARGIN,
     PUSH_RADIUS,
+    RIM_GRASP_SIDE,
     SWEEP_GOAL_MARGIN,
+    ScriptedExpert,
     _clearance,
     _grip_heading,
     _is_clear_line,
@@ -40,6 +44,30 @@ def test_grip_heading_opens_the_fingers_along_the_axis() -> None:
         opening = top_down(heading).as_matrix()[:2, 1]  # TCP y = finger-opening axis
         assert abs(float(opening @ axis)) == pytest.approx(1.0, abs=1e-9)
         assert abs(heading - 0.3) <= np.pi / 2 + 1e-9  # the nearer of the two symmetric ones
+
+
+@pytest.mark.parametrize("bowl_yaw", [0.0, 0.4, -1.3, 2.9])
+def test_bowl_grasp_pinches_the_rim_facet_facing_away_squarely(bowl_yaw: float) -> None:
+    """The pads must lie flat on one rim facet (straddling two, the light bowl tilts out): the
+    grasp point is that facet's centre, on the side facing ``RIM_GRASP_SIDE``, and the fingers
+    open along its normal, whatever the bowl's yaw."""
+    spec = GRASPS[Entity.BOWL]
+    bowl = np.array([0.05, -0.1, 0.82])
+    quat = Rotation.from_euler("z", bowl_yaw).as_quat(scalar_first=True)
+    obs = {"object_names": [Entity.BOWL.value], "object_poses": [[*bowl, *quat]],
+           "eef_pos": np.array([0.0, 0.0, 1.0]), "eef_quat": TOP_DOWN.as_quat(scalar_first=True)}
+    point, heading = ScriptedExpert()._grasp_pose(obs, Entity.BOWL)
+    radial = point[:2] - bowl[:2]
+    assert np.linalg.norm(radial) == pytest.approx(spec.rim_radius)
+    assert point[2] == pytest.approx(bowl[2] + spec.height)
+    angle = np.arctan2(radial[1], radial[0])
+    local = np.remainder(angle - bowl_yaw + np.pi, 2 * np.pi) - np.pi
+    assert min(abs(local - f) for f in spec.rim_facets) < 1e-9  # a facet centre, in body frame
+    gaps = np.diff(np.sort(spec.rim_facets))
+    assert abs(np.remainder(angle - RIM_GRASP_SIDE + np.pi, 2 * np.pi) - np.pi) <= (
+        gaps.max() / 2 + 1e-9)  # the facet nearest the wanted side
+    opening = top_down(heading).as_matrix()[:2, 1]  # TCP y = finger-opening axis
+    assert abs(float(opening @ radial)) / np.linalg.norm(radial) == pytest.approx(1.0)
 
 
 def test_release_and_lift_opens_then_rises() -> None:
@@ -122,6 +150,32 @@ def test_measured_boxes_match_the_model(act_env) -> None:
         model = act_env.geometry[entity]
         assert np.allclose(box.center, model.center, atol=0.003), entity
         assert np.allclose(box.half_extents, model.half_extents, atol=0.003), entity
+
+
+@pytest.mark.sim
+def test_bowl_rim_facets_match_the_model(act_env) -> None:
+    """The bowl grasp pinches one flat facet of the rim wall: its facets (the thin wall slabs
+    that reach the bowl's top, wide enough for a finger pad) must be where ``GRASPS`` says, in
+    the bowl's body frame, and the grasp height must lie on them."""
+    model, data, index = act_env.model, act_env.data, act_env.index
+    body = index.body[Entity.BOWL]
+    rot, origin = data.xmat[body].reshape(3, 3), data.xpos[body]
+    box = ENTITY_BOXES[Entity.BOWL]
+    top = float(box.center[2] + box.half_extents[2])
+    found, spans = set(), set()
+    for g in index.entity_geoms(Entity.BOWL, collision_only=True, model=model):
+        size = model.geom_size[g]
+        local = rot.T @ (data.geom_xpos[g] - origin)
+        # a wall slab (the inner, lower wall stops well below the rim) at least a pad wide
+        if size[0] < 0.002 and size[1] > 0.008 and local[2] + size[2] > top - 0.003:
+            found.add((round(float(np.degrees(np.arctan2(local[1], local[0]))), 1),
+                       round(float(np.hypot(local[0], local[1])), 4)))
+            spans.add((round(float(local[2] - size[2]), 4), round(float(local[2] + size[2]), 4)))
+    spec = GRASPS[Entity.BOWL]
+    assert {radius for _, radius in found} == {spec.rim_radius}
+    assert sorted(a for a, _ in found) == pytest.approx(
+        sorted(np.degrees(spec.rim_facets)), abs=0.2)
+    assert all(low + 0.01 < spec.height < high - 0.01 for low, high in spans)
 
 
 @pytest.mark.sim

@@ -60,15 +60,27 @@ class GraspSpec:
 
     #: TCP height above the body origin at the grasp.
     height: float
-    #: Horizontal offset of the grasp point from the body origin, world frame (the bowl's rim).
-    offset: tuple[float, float] = (0.0, 0.0)
+    #: A rim pinch: the radius of the rim wall's flat facets and their body-frame headings
+    #: (rad). The fingers straddle the facet facing ``RIM_GRASP_SIDE``, opening along its
+    #: normal, so the pads lie flat on one facet.
+    rim_radius: float = 0.0
+    rim_facets: tuple[float, ...] = ()
     #: Body axis the fingers must close across (None: round, any heading).
     across_axis: int | None = None
 
 
+#: World heading of the rim side to pinch: away from the robot (its base is at -x). Near the base
+#: the controller settles up to ~4 cm short in x; radially that only shifts the pinch.
+RIM_GRASP_SIDE = 0.0
+
 GRASPS: dict[Entity, GraspSpec] = {
-    # The bowl (10.8 cm) is wider than the Panda's 8 cm opening: pinch its right-hand rim.
-    Entity.BOWL: GraspSpec(height=0.040, offset=(0.0, -0.046)),
+    # The bowl (10.8 cm) is wider than the Panda's 8 cm opening: pinch its rim wall (17 flat
+    # 19 mm facets and a narrow filler, measured from the compiled model) squarely on one facet
+    # and low, the pads wholly on the 2.6 mm wall: pads straddling two facets or riding its top
+    # edge let the light bowl (6 g) tilt out of the pinch as it is lifted.
+    Entity.BOWL: GraspSpec(height=0.030, rim_radius=0.0471, rim_facets=tuple(np.radians([
+        2.3, 22.9, 43.5, 64.0, 90.1, 111.5, 132.3, 153.4, 174.4, -165.2, -144.3, -123.1,
+        -102.4, -81.5, -60.4, -39.6, -18.2]))),
     Entity.CREAM_CHEESE: GraspSpec(height=0.004, across_axis=1),
     # The fingers reach 5.5 cm below the palm and the bottle is 15.8 cm tall: grasp high.
     Entity.WINE_BOTTLE: GraspSpec(height=0.112),
@@ -92,6 +104,10 @@ REACH_TOLERANCE = 0.006
 SETTLE_CHUNKS = 6
 #: Steps to close or open the gripper.
 GRIPPER_STEPS = 8
+#: ... after which, when grasping, hold (up to SETTLE_CHUNKS x SETTLE_STEPS) until the fingers
+#: close by less than this per SETTLE_STEPS: they lag their set point, and lifting while they
+#: still close pinches the bowl's thin rim off-centre, so it slips out.
+GRIP_STILL = 0.001
 #: Height above the grasp/place pose from which to descend, and the carry clearance.
 APPROACH_HEIGHT = 0.10
 CARRY_CLEARANCE = 0.06
@@ -108,7 +124,8 @@ TURN_STEPS = 36
 TURN_LIFT = 0.015
 #: Sweeping: pusher height above the table per patient, its stand-off behind the patient, the
 #: push speed and how close to the goal counts as arrived.
-PUSH_HEIGHT: dict[Entity, float] = {Entity.BOWL: 0.022, Entity.CREAM_CHEESE: 0.010}
+#: (The finger collision meshes reach 1.1 cm below the TCP: lower, they drag on the table.)
+PUSH_HEIGHT: dict[Entity, float] = {Entity.BOWL: 0.022, Entity.CREAM_CHEESE: 0.013}
 PUSH_STANDOFF = 0.025
 #: How far past the patient's near face the pusher is commanded (the controller's spring).
 PUSH_LEAD = 0.035
@@ -132,6 +149,12 @@ PUSH_RADIUS: dict[Entity, float] = {Entity.BOWL: 0.056, Entity.CREAM_CHEESE: 0.0
 PUSH_FIXTURES = (Entity.STOVE, Entity.STOVE_KNOB, Entity.WOODEN_CABINET, Entity.PLATE)
 PUSH_GRID = 0.015
 PUSH_MARGIN = 0.012
+#: ... and the clearance a push path (and the straight push a goal is picked for) keeps where
+#: it can: a pushed box drifts sideways by a few centimetres, and one that grazes an object is
+#: deflected along it (the plate steered the cheese away from the stove).
+PUSH_PATH_MARGIN = 0.035
+#: ... unless that makes the path longer than this (a detour costs its own turns and drift).
+PUSH_ROOMY_DETOUR = 0.10
 #: ... except within this distance of the path's start and goal.
 PUSH_END_ZONE = 0.04
 #: Pushing: how far ahead on the leg the pusher aims, the turn (rad) beyond which it goes round
@@ -144,6 +167,9 @@ PUSH_HOVER = 0.05
 PUSH_STALL_DISTANCE = 0.01
 PUSH_STALL_CHUNKS = 6
 PUSH_REPLANS = 2
+#: ... and so does one the object has slid this far off (sideways): pushed off-centre it turns
+#: and runs away from the pusher, which lags the controller and can no longer steer it back.
+PUSH_MAX_DRIFT = 0.05
 #: How far the pusher backs off, against the push, before lifting away from the object.
 PUSH_BACKOFF = 0.04
 #: Steps between re-aims while pushing.
@@ -205,6 +231,17 @@ def _grip_heading(axis_world: np.ndarray, reference: float) -> float:
     # top_down(yaw) opens the fingers along (sin yaw, -cos yaw).
     base = float(np.arctan2(-axis_world[0], axis_world[1])) + np.pi
     return _closest_heading([base, base + np.pi], reference)
+
+
+def _opening(obs: Mapping[str, Any]) -> float:
+    """The observed fingertip distance (m)."""
+    return float(np.ravel(obs["gripper_opening"])[0])
+
+
+def _nominal_hang(patient: Entity) -> float:
+    """How far the held object's bottom is below the TCP when gripped as planned."""
+    box = ENTITY_BOXES[patient]
+    return GRASPS[patient].height - float(box.center[2] - box.half_extents[2])
 
 
 def _raised(point: np.ndarray, height: float) -> np.ndarray:
@@ -304,13 +341,19 @@ class ScriptedExpert:
     def _grasp_pose(self, obs: Mapping[str, Any], patient: Entity) -> tuple[np.ndarray, float]:
         pose = object_poses(obs)[patient]
         spec = GRASPS[patient]
-        point = pose.pos + np.array([*spec.offset, spec.height])
+        point = pose.pos + np.array([0.0, 0.0, spec.height])
         reference = float(tcp_yaw_of(obs))
-        if spec.across_axis is None:
-            heading = _closest_heading([0.0, np.pi], reference)
-        else:
+        if spec.rim_facets:
+            yaw = _yaw_of(pose)
+            facet = _closest_heading([yaw + f for f in spec.rim_facets], RIM_GRASP_SIDE)
+            radial = np.array([np.cos(facet), np.sin(facet)])
+            point[:2] += spec.rim_radius * radial
+            heading = _grip_heading(radial, reference)
+        elif spec.across_axis is not None:
             axis = Rotation.from_quat(pose.quat, scalar_first=True).as_matrix()[:, spec.across_axis]
             heading = _grip_heading(axis, reference)
+        else:
+            heading = _closest_heading([0.0, np.pi], reference)
         return point, heading
 
     def _placement(self, obs: Mapping[str, Any], patient: Entity, target: Entity,
@@ -386,35 +429,64 @@ class ScriptedExpert:
             obs = yield name, relative_to, hold(goal, top_down(heading), gripper, SETTLE_STEPS)
         return obs
 
+    def _reach_grasp(self, obs: Mapping[str, Any], patient: Entity, grasp: np.ndarray,
+                     heading: float) -> Generator:
+        """Approach above the grasp point, descend onto it and close the gripper until the
+        fingers stop; returns the latest observation."""
+        above = _raised(grasp, APPROACH_HEIGHT)
+        obs = yield "approach", patient, self._move(obs, above, heading, GRIPPER_OPEN,
+                                                    TRAVEL_STEP)
+        obs = yield from self._settle(obs, "approach", patient, above, heading, GRIPPER_OPEN)
+        obs = yield "descend", patient, self._move(obs, grasp, heading, GRIPPER_OPEN, FINE_STEP)
+        obs = yield from self._settle(obs, "descend", patient, grasp, heading, GRIPPER_OPEN)
+        obs = yield "grasp", patient, hold(grasp, top_down(heading), GRIPPER_CLOSED,
+                                           GRIPPER_STEPS)
+        for _ in range(SETTLE_CHUNKS):
+            before = _opening(obs)
+            obs = yield "grasp", patient, hold(grasp, top_down(heading), GRIPPER_CLOSED,
+                                               SETTLE_STEPS)
+            if before - _opening(obs) < GRIP_STILL:
+                break
+        return obs
+
     def _put(self, obs: Mapping[str, Any], patient: Entity, target: Entity,
              modifier: Modifier) -> Generator:
         for _attempt in range(GRASP_RETRIES + 1):
             grasp, heading = self._grasp_pose(obs, patient)
-            above = _raised(grasp, APPROACH_HEIGHT)
-            obs = yield "approach", patient, self._move(obs, above, heading, GRIPPER_OPEN,
-                                                        TRAVEL_STEP)
-            obs = yield from self._settle(obs, "approach", patient, above, heading, GRIPPER_OPEN)
-            obs = yield "descend", patient, self._move(obs, grasp, heading, GRIPPER_OPEN,
-                                                       FINE_STEP)
-            obs = yield from self._settle(obs, "descend", patient, grasp, heading, GRIPPER_OPEN)
-            obs = yield "grasp", patient, hold(grasp, top_down(heading), GRIPPER_CLOSED,
-                                               GRIPPER_STEPS)
+            obs = yield from self._reach_grasp(obs, patient, grasp, heading)
             start_z = object_poses(obs)[patient].pos[2]
             place = self._placement(obs, patient, target, modifier)
-            carry_z = self._carry_height(obs, patient, target, place)
+            carry_z = self._carry_height(obs, patient, target, place, _nominal_hang(patient))
             lift = np.array([*grasp[:2], carry_z])
             obs = yield "lift", patient, self._move(obs, lift, heading, GRIPPER_CLOSED,
                                                     FINE_STEP, careful_at="start")
+            # A loaded arm lags the lift: wait for it (carrying from where the TCP is would drag
+            # the object into the tall cabinet's side), then check the object came along.
+            obs = yield from self._settle(obs, "lift", patient, lift, heading, GRIPPER_CLOSED)
             if object_poses(obs)[patient].pos[2] - start_z > 0.03:
                 break
             # The object did not come up: open, back off and try again from the top.
             obs = yield "regrasp", patient, self._move(obs, lift, heading, GRIPPER_OPEN,
                                                        TRAVEL_STEP)
+        # The object hangs lower than planned (the pinched bowl tilts, the bottle slips): size
+        # the carry height from the real hang.
         tcp = np.asarray(obs["eef_pos"], dtype=float)
-        offset = tcp - object_poses(obs)[patient].pos  # object-centric: hold where we gripped
+        held = object_poses(obs)[patient]
+        offset = tcp - held.pos  # object-centric: hold where we gripped
         place = self._placement(obs, patient, target, modifier)
-        over = np.array([*(place + offset)[:2], tcp[2]])
+        hang = max(tcp[2] - float(box_corners(held, ENTITY_BOXES[patient])[:, 2].min()),
+                   _nominal_hang(patient))
+        carry_z = max(self._carry_height(obs, patient, target, place, hang), lift[2])
+        if carry_z - tcp[2] > REACH_TOLERANCE:
+            up = np.array([*tcp[:2], carry_z])
+            obs = yield "lift", patient, self._move(obs, up, heading, GRIPPER_CLOSED,
+                                                    TRAVEL_STEP)
+            obs = yield from self._settle(obs, "lift", patient, up, heading, GRIPPER_CLOSED)
+        over = np.array([*(place + offset)[:2], carry_z])
         obs = yield "carry", target, self._move(obs, over, heading, GRIPPER_CLOSED, TRAVEL_STEP)
+        # Arrive before lowering, so the descent is straight down (not a diagonal that clips
+        # the target's edge).
+        obs = yield from self._settle(obs, "carry", target, over, heading, GRIPPER_CLOSED)
         obs = yield "lower", target, self._move(obs, place + offset, heading, GRIPPER_CLOSED,
                                                 FINE_STEP)
         obs = yield from self._settle(obs, "lower", target, place + offset, heading,
@@ -426,8 +498,9 @@ class ScriptedExpert:
                                             heading, GRIPPER_OPEN, FINE_STEP, careful_at="start")
 
     def _carry_height(self, obs: Mapping[str, Any], patient: Entity, target: Entity,
-                      place: np.ndarray) -> float:
-        """TCP height that keeps the held object's bottom clear of everything on the way."""
+                      place: np.ndarray, hang: float) -> float:
+        """TCP height that keeps the held object's bottom (``hang`` below the TCP) clear of
+        everything on the way."""
         poses = object_poses(obs)
         start = poses[patient].pos[:2]
         radius = float(np.linalg.norm(ENTITY_BOXES[patient].half_extents[:2])) + CARRY_CORRIDOR
@@ -436,9 +509,7 @@ class ScriptedExpert:
             o for o in ENTITY_BOXES
             if min(_clearance(p, poses[o], ENTITY_BOXES[o]) for p in path) < radius])]
         tallest = max(float(box_corners(poses[e], ENTITY_BOXES[e])[:, 2].max()) for e in near)
-        p_box = ENTITY_BOXES[patient]
-        bottom_below_tcp = GRASPS[patient].height + float(p_box.half_extents[2] - p_box.center[2])
-        return max(tallest, place[2]) + bottom_below_tcp + CARRY_CLEARANCE
+        return max(tallest, place[2]) + hang + CARRY_CLEARANCE
 
     def _turn_knob(self, obs: Mapping[str, Any]) -> Generator:
         knob = object_poses(obs)[Entity.STOVE_KNOB]
@@ -471,14 +542,7 @@ class ScriptedExpert:
 
     def _turn_object(self, obs: Mapping[str, Any], patient: Entity) -> Generator:
         grasp, heading = self._grasp_pose(obs, patient)
-        obs = yield "approach", patient, self._move(obs, _raised(grasp, APPROACH_HEIGHT),
-                                                    heading, GRIPPER_OPEN, TRAVEL_STEP)
-        obs = yield from self._settle(obs, "approach", patient, _raised(grasp, APPROACH_HEIGHT),
-                                      heading, GRIPPER_OPEN)
-        obs = yield "descend", patient, self._move(obs, grasp, heading, GRIPPER_OPEN, FINE_STEP)
-        obs = yield from self._settle(obs, "descend", patient, grasp, heading, GRIPPER_OPEN)
-        obs = yield "grasp", patient, hold(grasp, top_down(heading), GRIPPER_CLOSED,
-                                           GRIPPER_STEPS)
+        obs = yield from self._reach_grasp(obs, patient, grasp, heading)
         up = _raised(grasp, TURN_LIFT)
         obs = yield "lift", patient, self._move(obs, up, heading, GRIPPER_CLOSED, FINE_STEP)
         turn = np.concatenate([
@@ -496,7 +560,8 @@ class ScriptedExpert:
     def _push_leg(self, obs: Mapping[str, Any], patient: Entity, target: Entity,
                   leg_start: np.ndarray, leg_end: np.ndarray, push_z: float, heading: float
                   ) -> Generator:
-        """Push along one straight leg; returns True when the object stopped making progress."""
+        """Push along one straight leg; returns True when the object stopped making progress
+        or slid off the leg."""
         length = float(np.linalg.norm(leg_end - leg_start))
         leg = (leg_end - leg_start) / length
         history: list[float] = []
@@ -510,12 +575,15 @@ class ScriptedExpert:
             if len(history) > PUSH_STALL_CHUNKS and (
                     along - history[-PUSH_STALL_CHUNKS - 1] < PUSH_STALL_DISTANCE):
                 return True
+            off = pose.pos[:2] - leg_start - along * leg
+            if np.linalg.norm(off) > PUSH_MAX_DRIFT:
+                return True
             # Pure pursuit: aim at a point on the leg a little ahead of the object, from a
             # pusher PUSH_LEAD past its near face, so the compliant controller keeps pushing.
             carrot = leg_start + leg * min(along + PUSH_LOOKAHEAD, length)
             direction = carrot - pose.pos[:2]
             direction = direction / max(float(np.linalg.norm(direction)), 1e-9)
-            lead = min(PUSH_LEAD, length - along)
+            lead = min(PUSH_LEAD, length - along + PUSH_TOLERANCE)
             pusher = pose.pos[:2] - direction * (_half_along(pose, patient, direction)
                                                  + FINGER_HALF_WIDTH - lead)
             obs = yield "push", target, hold(np.array([*pusher, push_z]), top_down(heading),
@@ -641,9 +709,11 @@ def _nearest_right_of_spot(poses: dict[Entity, Pose], patient: Entity, target: E
     if not spots:
         raise RuntimeError(f"no free table spot right of the {target.phrase} for the "
                            f"{patient.phrase}: every candidate touches another object")
-    # Prefer one straight push (a detour's turn costs a re-approach and drifts the object).
-    straight = (spot for spot in spots
-                if _is_clear_line(here, spot, poses, patient, others, ends=(here, spot)))
+    # Prefer one straight push (a detour's turn costs a re-approach and drifts the object),
+    # roomy if one is.
+    straight = (spot for margin in (PUSH_PATH_MARGIN, PUSH_MARGIN) for spot in spots
+                if _is_clear_line(here, spot, poses, patient, others, ends=(here, spot),
+                                  margin=margin))
     return next(straight, spots[0])
 
 
@@ -662,20 +732,23 @@ def _right_of_spares(points: np.ndarray, poses: dict[Entity, Pose], target: Enti
 
 
 def _is_free(point: np.ndarray, poses: dict[Entity, Pose], patient: Entity,
-             others: list[Entity], ends: tuple[np.ndarray, ...] = ()) -> bool:
-    """The pushed patient centred at ``point`` keeps ``PUSH_MARGIN`` from every one of
-    ``others`` (anywhere within ``PUSH_END_ZONE`` of ``ends`` it may come closer)."""
+             others: list[Entity], ends: tuple[np.ndarray, ...] = (),
+             margin: float = PUSH_MARGIN) -> bool:
+    """The pushed patient centred at ``point`` keeps ``margin`` from every one of ``others``
+    (anywhere within ``PUSH_END_ZONE`` of ``ends`` it may come closer)."""
     if any(np.linalg.norm(point - end) < PUSH_END_ZONE for end in ends):
         return True
-    room = PUSH_RADIUS[patient] + PUSH_MARGIN
+    room = PUSH_RADIUS[patient] + margin
     return all(_clearance(point, poses[e], ENTITY_BOXES[e]) >= room for e in others)
 
 
 def _is_clear_line(a: np.ndarray, b: np.ndarray, poses: dict[Entity, Pose], patient: Entity,
-                   others: list[Entity], ends: tuple[np.ndarray, ...]) -> bool:
-    """Pushing the patient straight from ``a`` to ``b`` touches none of ``others``."""
+                   others: list[Entity], ends: tuple[np.ndarray, ...],
+                   margin: float = PUSH_MARGIN) -> bool:
+    """Pushing the patient straight from ``a`` to ``b`` keeps ``margin`` from ``others``."""
     n = max(int(np.linalg.norm(b - a) / (PUSH_GRID / 2)), 2)
-    return all(_is_free(p, poses, patient, others, ends) for p in np.linspace(a, b, n)[1:-1])
+    return all(_is_free(p, poses, patient, others, ends, margin)
+               for p in np.linspace(a, b, n)[1:-1])
 
 
 def _half_along(pose: Pose, entity: Entity, direction: np.ndarray) -> float:
@@ -688,27 +761,41 @@ def _half_along(pose: Pose, entity: Entity, direction: np.ndarray) -> float:
 def _push_path(start: np.ndarray, goal: np.ndarray, poses: dict[Entity, Pose],
                patient: Entity) -> list[np.ndarray]:
     """Waypoints (after ``start``) for pushing the patient to ``goal``: a shortest path on a
-    table grid that touches no other object, shortcut to the fewest straight legs. When the
-    movable objects wall the patient in, it may nudge them (only fixtures are then avoided)."""
-    for obstacles in ([e for e in ENTITY_BOXES if e is not patient],
-                      [e for e in PUSH_FIXTURES if e is not patient]):
-        path = _grid_path(start, goal, poses, patient, obstacles)
-        if path is not None:
-            return path
-    return [goal]  # walled in: push straight and let the checker judge
+    table grid that keeps ``PUSH_MARGIN`` from every other object, shortcut to the fewest
+    straight legs; one keeping ``PUSH_PATH_MARGIN`` if that is at most ``PUSH_ROOMY_DETOUR``
+    longer. When the movable objects wall the patient in, it may nudge them (only fixtures are
+    then avoided)."""
+    everything = [e for e in ENTITY_BOXES if e is not patient]
+    tight = _grid_path(start, goal, poses, patient, everything, PUSH_MARGIN)
+    if tight is None:
+        fixtures = [e for e in PUSH_FIXTURES if e is not patient]
+        tight = _grid_path(start, goal, poses, patient, fixtures, PUSH_MARGIN)
+        return [goal] if tight is None else tight  # walled in: push straight, let it be judged
+    roomy = _grid_path(start, goal, poses, patient, everything, PUSH_PATH_MARGIN)
+    if roomy is not None and (_path_length(start, roomy)
+                              <= _path_length(start, tight) + PUSH_ROOMY_DETOUR):
+        return roomy
+    return tight
+
+
+def _path_length(start: np.ndarray, waypoints: list[np.ndarray]) -> float:
+    """Length of the push path from ``start`` through ``waypoints``."""
+    points = np.array([start, *waypoints])
+    return float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum())
 
 
 def _grid_path(start: np.ndarray, goal: np.ndarray, poses: dict[Entity, Pose],
-               patient: Entity, others: list[Entity]) -> list[np.ndarray] | None:
+               patient: Entity, others: list[Entity], margin: float
+               ) -> list[np.ndarray] | None:
     xs = np.arange(PUSH_AREA[0][0], PUSH_AREA[0][1] + 1e-9, PUSH_GRID)
     ys = np.arange(PUSH_AREA[1][0], PUSH_AREA[1][1] + 1e-9, PUSH_GRID)
     ends = (start, goal)  # the ends may sit closer to a neighbour (the goal hugs its target)
 
     def free(point: np.ndarray) -> bool:
-        return _is_free(point, poses, patient, others, ends)
+        return _is_free(point, poses, patient, others, ends, margin)
 
     def visible(a: np.ndarray, b: np.ndarray) -> bool:
-        return _is_clear_line(a, b, poses, patient, others, ends)
+        return _is_clear_line(a, b, poses, patient, others, ends, margin)
 
     if visible(start, goal):
         return [goal]
