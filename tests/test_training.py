@@ -235,3 +235,38 @@ def test_resume_refuses_another_config_or_dataset(tmp_path: Path) -> None:
                    policy="toy", config={"width": 4}, dataset_hash="abc")
     with pytest.raises(CheckpointMismatchError, match="not 'other'"):
         load_checkpoint(tmp_path, policy="other")
+
+
+# -- open-loop fit (benchmarks/open_loop.py) --------------------------------------------------
+
+class _HoldPolicy:
+    """Keeps the TCP where the last observation put it; records what it was fed."""
+
+    observation_keys = frozenset({"eef_pos"})
+
+    def __init__(self) -> None:
+        self.calls: list[np.ndarray] = []
+
+    def reset(self, instruction: str, graph: object) -> None:
+        self.calls.clear()
+
+    def infer(self, obs: dict) -> dict:
+        self.calls.append(np.asarray(obs["eef_pos"]))
+        actions = np.zeros((10, 7))
+        actions[:, :3] = obs["eef_pos"]
+        actions[:, 6] = -1.0
+        return {"actions": actions}
+
+
+def test_open_loop_scores_a_hold_policy_as_holding(act_file: Path) -> None:
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from open_loop import open_loop
+
+    policy = _HoldPolicy()
+    result = open_loop(policy, act_file, windows=8, history=3, stride=2)
+    assert result["windows"] == 8
+    assert result["position_error_m"] == pytest.approx(result["hold_error_m"])
+    assert 1 <= len(policy.calls) <= 3  # the last window's history, padding not fed twice
+    assert 0.0 <= result["gripper_sign_agreement"] <= 1.0

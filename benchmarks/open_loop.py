@@ -1,0 +1,106 @@
+"""Open-loop fit: how far a policy's action chunks are from the demonstrations it learned from.
+
+Before blaming the benchmark for a low success rate, check the policy fits its own training
+data. For sampled windows of a CoMani HDF5 dataset this feeds the policy, through the normal
+protocol (``reset`` then one ``infer`` per history frame, ``--stride`` control steps apart, as
+the evaluator does), the stored observations of that window, and compares the chunk returned at
+the window's current step ``t`` with the demonstrated commands ``actions[t .. t+H-1]``:
+
+* **position error**: mean distance between predicted and demonstrated TCP targets, per chunk
+  step and overall;
+* **hold**: the same for a policy that keeps the TCP where it is (``eef_pos[t]``), the score of
+  doing nothing;
+* **gripper sign agreement**: the fraction of steps whose open/close command matches.
+
+No simulator is involved, so it runs anywhere the dataset is. Results go to
+``benchmarks/results/open_loop-<policy>-<time>.json``.
+
+    python benchmarks/open_loop.py --policy graphpoint --data datasets/mod.hdf5 --windows 64
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:  # run as a script from anywhere
+    sys.path.insert(0, str(REPO))
+
+
+def open_loop(policy: Any, data: str | Path, windows: int = 64, history: int = 10,
+              stride: int = 10, seed: int = 0) -> dict[str, Any]:
+    """Chunk errors of ``policy`` on ``windows`` random windows of ``data`` (see module doc)."""
+    from comani.tasks import PaperIndex, Suite, get_task
+    from policies.common.dataset import WindowDataset
+
+    keys = sorted(set(policy.observation_keys) | {"eef_pos"})
+    dataset = WindowDataset(data, obs_keys=keys, future_keys=("actions",), n_obs=history,
+                            obs_stride=stride)
+    rng = np.random.default_rng(seed)
+    picks = rng.choice(len(dataset), size=min(windows, len(dataset)), replace=False)
+    errors, holds, gripper_ok = [], [], []
+    for item in picks:
+        sample = dataset[int(item)]
+        demo, t = (int(v) for v in sample["index"])
+        info = dataset.demos[demo]
+        suite = Suite.parse(info.suite)
+        task = get_task(suite, PaperIndex(suite, info.paper_index))
+        subtask = task.subtasks[info.subtask_starts.index(info.subtask_start(t))]
+        policy.reset(subtask.instruction, subtask)
+        frames = dataset.window_frames(demo, t)[0]
+        first = int(np.sum(frames == frames[0])) - 1  # a window clamped at 0 repeats frame 0
+        for i in range(first, history):  # the policy builds its own history, one call each
+            out = policy.infer({k: sample["obs"][k][i] for k in keys})
+        predicted = np.asarray(out["actions"], float)
+        demonstrated = np.asarray(sample["future"]["actions"], float)[:len(predicted)]
+        errors.append(np.linalg.norm(predicted[:, :3] - demonstrated[:, :3], axis=-1))
+        holds.append(np.linalg.norm(sample["obs"]["eef_pos"][-1] - demonstrated[:, :3], axis=-1))
+        gripper_ok.append(np.sign(predicted[:, 6]) == np.sign(demonstrated[:, 6]))
+    per_step = np.mean(errors, axis=0)
+    return {"windows": len(picks), "position_error_m": float(np.mean(errors)),
+            "position_error_per_step_m": [round(float(e), 4) for e in per_step],
+            "hold_error_m": float(np.mean(holds)),
+            "gripper_sign_agreement": float(np.mean(gripper_ok))}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--policy", default="graphpoint")
+    parser.add_argument("--checkpoint", default=None,
+                        help="default: the policy's own (GraphPoint: the shipped checkpoint)")
+    parser.add_argument("--data", required=True, help="a CoMani HDF5 dataset")
+    parser.add_argument("--windows", type=int, default=64)
+    parser.add_argument("--history", type=int, default=10, help="frames fed before the chunk")
+    parser.add_argument("--stride", type=int, default=10,
+                        help="control steps between fed frames (the evaluator's chunk length)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
+    args = parser.parse_args(argv)
+
+    from policies.registry import make_policy
+
+    kwargs = {"checkpoint": args.checkpoint} if args.checkpoint else {}
+    policy = make_policy(args.policy, **kwargs)
+    start = time.perf_counter()
+    result = open_loop(policy, args.data, args.windows, args.history, args.stride, args.seed)
+    result.update(policy=args.policy, checkpoint=args.checkpoint, data=str(args.data),
+                  seed=args.seed, wall_s=round(time.perf_counter() - start, 1))
+    args.out.mkdir(parents=True, exist_ok=True)
+    path = args.out / f"open_loop-{args.policy}-{time.strftime('%Y%m%d-%H%M%S')}.json"
+    path.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"{args.policy}: chunk position error {100 * result['position_error_m']:.1f} cm "
+          f"(hold the TCP: {100 * result['hold_error_m']:.1f} cm), gripper sign agreement "
+          f"{100 * result['gripper_sign_agreement']:.0f}% over {result['windows']} windows")
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
