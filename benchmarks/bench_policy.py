@@ -164,9 +164,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
               "results": rows, "training": training}
     for row in rows:
         verdict = "meets" if row["meets_target"] else "MISSES"
+        target = (f"{verdict} the {row['target_hz']} Hz target" if row["target_hz"]
+                  else "no target for this size")
         print(f"{row['config']:>6}: {row['median_ms']:7.1f} ms median, {row['p95_ms']:7.1f} ms "
-              f"p95 per 10-action chunk -> {row['chunks_per_s']:5.1f} Hz ({verdict} the "
-              f"{row['target_hz']} Hz target); CPU time {row['cpu_median_ms']:.1f} ms")
+              f"p95 per 10-action chunk -> {row['chunks_per_s']:5.1f} Hz ({target}); "
+              f"CPU time {row['cpu_median_ms']:.1f} ms")
     for row in training:
         print(f"{row['config']:>6}: {row['train_step_s']:.3f} s per training step at batch "
               f"{row['batch_size']} (CPU time {row['train_step_cpu_s']:.3f} s) -> "

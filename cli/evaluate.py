@@ -155,9 +155,17 @@ def bench(
                              "goes."),
     fake: bool = typer.Option(False, "--fake", help="Time the pipeline on the fake env (no "
                               "MuJoCo): a smoke test of the benchmark itself."),
+    graphpoint_sizes: str | None = typer.Option(
+        None, "--graphpoint-sizes", help="Instead: GraphPoint's latency per 10-action chunk at "
+        "these config sizes (e.g. small,paper; untrained weights, no simulator), against the "
+        "20 Hz / 7.8 Hz targets (benchmarks/bench_policy.py)."),
 ) -> None:
     """Episodes/min, env steps/s versus raw MuJoCo, and policy latency per call."""
-    bench_eval = _load_bench_eval()
+    if graphpoint_sizes:
+        _load_benchmark("bench_policy").main(
+            ["--configs", graphpoint_sizes, "--calls", str(calls), "--out", str(out)])
+        return
+    bench_eval = _load_benchmark("bench_eval")
     result = bench_eval.run_bench(suite=suite, policy=policy, checkpoint=checkpoint,
                                   variant=variant, episodes=episodes, steps=steps, calls=calls,
                                   max_steps=max_steps, fake=fake)
@@ -165,14 +173,14 @@ def bench(
     typer.echo(f"wrote {bench_eval.write_result(result, out)}")
 
 
-def _load_bench_eval() -> Any:
-    """benchmarks/ is no package (it is not installed); load bench_eval.py from the checkout."""
+def _load_benchmark(name: str) -> Any:
+    """benchmarks/ is no package (it is not installed); load ``name``.py from the checkout."""
     import importlib.util
 
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_eval.py"
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
     if not path.exists():
         raise FileNotFoundError(f"{path} is missing: `comani bench` runs from a source checkout")
-    spec = importlib.util.spec_from_file_location("bench_eval", path)
+    spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(spec)
     assert spec.loader is not None
     spec.loader.exec_module(module)

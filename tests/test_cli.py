@@ -61,3 +61,13 @@ def test_wrong_suite_is_one_line_naming_choices(capsys):
 def test_version(capsys):
     code, out, _ = run(capsys, "--version")
     assert code == 0 and __version__ in out
+
+
+def test_bench_graphpoint_sizes_times_the_policy_alone(capsys, tmp_path):
+    code, out, _ = run(capsys, "bench", "--graphpoint-sizes", "tiny", "--calls", "3",
+                       "--out", str(tmp_path))
+    assert code == 0, out
+    assert "per 10-action chunk" in out
+    (path,) = tmp_path.glob("bench_policy-*.json")
+    (row,) = json.loads(path.read_text())["results"]
+    assert row["config"] == "tiny" and row["median_ms"] > 0

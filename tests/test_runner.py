@@ -383,9 +383,10 @@ def test_real_sim_records_match_across_workers_and_recording(tmp_path: Path) -> 
 @pytest.mark.slow
 def test_real_sim_bench_measures_physics_ratio(tmp_path: Path) -> None:
     pytest.importorskip("mujoco")
-    from cli.evaluate import _load_bench_eval
+    from cli.evaluate import _load_benchmark
 
-    measured = _load_bench_eval().run_bench("mod", "scripted", episodes=1, steps=20, calls=5,
-                                            max_steps=20)
+    bench_eval = _load_benchmark("bench_eval")
+    measured = bench_eval.run_bench("mod", "scripted", episodes=1, steps=20, calls=5,
+                                    max_steps=20)
     assert measured["substeps"] == 25 and measured["mj_step_us"] > 0
     assert measured["env_step_over_physics"] > 0 and measured["episodes"] == 1
