@@ -271,13 +271,13 @@ def test_unknown_options_and_variants_are_refused(dataset_path: Path, tmp_path: 
 def test_point_policy_tracks_decode_to_the_commanded_actions(dataset_path: Path) -> None:
     """Point Policy learns the keypoints of the commanded poses: their rigid fit is the dataset's
     action, even where the command leads the observed TCP (as the OSC's targets do)."""
-    from policies.baselines.point_policy.modeling_point_policy import keypoints_to_actions
+    from policies.common.keypoints import keypoints_to_poses
 
     model, batch = _model_and_batch("point_policy", dataset_path)
     batch["future"]["actions"][..., :3] += torch.tensor([0.03, -0.02, 0.01])  # a lead
     points = model.command_keypoints(batch).double().numpy()
     cam_to_world = batch["obs"]["cam_extrinsics"][:, -1].double().numpy()
-    poses = keypoints_to_actions(points, cam_to_world)
+    poses = keypoints_to_poses(points, cam_to_world)
     actions = batch["future"]["actions"][:, : model.config.horizon].double()
     np.testing.assert_allclose(poses[..., :3], actions[..., :3].numpy(), atol=1e-5)
     np.testing.assert_allclose(rotvec_to_matrix(torch.as_tensor(poses[..., 3:6])).numpy(),

@@ -187,13 +187,12 @@ class WindowDataset(Dataset):
 
     def window_frames(self, demo: int, t: int) -> tuple[np.ndarray, np.ndarray]:
         """Observation and future frame indices of sample (demo, t), clamped to the demo."""
-        last = self.demos[demo].length - 1
         obs = t - self.obs_stride * np.arange(self.n_obs - 1, -1, -1)
-        future = t + np.arange(1, self.horizon + 1)
-        return np.clip(obs, 0, last), np.clip(future, 0, last)
+        return np.clip(obs, 0, self.demos[demo].length - 1), self.future_frames(demo, t)
 
-    def future_frames(self, demo: int, t: int, key: str) -> np.ndarray:
-        """Future frame indices of ``key``: commands start at ``t``, observations at ``t+1``."""
+    def future_frames(self, demo: int, t: int, key: str | None = None) -> np.ndarray:
+        """Future frame indices of ``key``: commands start at ``t``, observations (and
+        ``key=None``) at ``t+1``; clamped to the demo."""
         first = t if key in COMMAND_KEYS else t + 1
         return np.clip(first + np.arange(self.horizon), 0, self.demos[demo].length - 1)
 

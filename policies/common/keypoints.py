@@ -1,4 +1,4 @@
-"""Training targets for policies that predict gripper keypoints (GraphPoint, Point Policy).
+"""Keypoint policies (GraphPoint, Point Policy): their training target and their action decoding.
 
 A keypoint policy's output is turned into a pose command by a rigid fit, so what it must learn
 is where the keypoints of the *commanded* TCP pose lie (the dataset's absolute action), not
@@ -10,9 +10,11 @@ commands moves the arm far more slowly than the demonstrations did.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
-from comani.sim.keypoints import reference_keypoints
+from comani.sim.keypoints import pose_from_keypoints, reference_keypoints
+from comani.sim.rotations import matrix_to_rotvec
 
 
 def rotvec_to_matrix(axis_angle: torch.Tensor) -> torch.Tensor:
@@ -46,3 +48,19 @@ def commanded_keypoints(actions: torch.Tensor, observed: torch.Tensor,
     cam_to_world = cam_to_world.float()
     offset = world - cam_to_world[:, None, None, :3, 3]
     return offset @ cam_to_world[:, None, :3, :3]  # R^T (p - t), row vectors
+
+
+def keypoints_to_poses(points: np.ndarray, cam_to_world: np.ndarray) -> np.ndarray:
+    """(B, H, 6, 3) camera-frame keypoints + (B, 4, 4) extrinsics -> (B, H, 6) world-frame TCP
+    position and axis-angle, each the least-squares rigid fit (Kabsch) of the robot-geometry
+    reference keypoints to one step's predicted set."""
+    world = (np.einsum("bij,bhkj->bhki", cam_to_world[:, :3, :3], points)
+             + cam_to_world[:, None, None, :3, 3])
+    b, h = world.shape[:2]
+    poses = np.empty((b, h, 6))
+    for i in range(b):
+        for j in range(h):
+            pos, rot, _opening = pose_from_keypoints(world[i, j])
+            poses[i, j, :3] = pos
+            poses[i, j, 3:6] = matrix_to_rotvec(rot)
+    return poses

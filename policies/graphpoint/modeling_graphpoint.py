@@ -31,7 +31,7 @@ from torch.nn import functional as F
 
 from comani.sim.rotations import matrix_to_rotvec, quat_to_matrix, rotvec_to_matrix
 from comani.tasks.registry import Subtask
-from policies.common.keypoints import commanded_keypoints
+from policies.common.keypoints import commanded_keypoints, keypoints_to_poses
 from policies.common.language import EmbeddingCache
 from policies.common.normalization import Normalizer
 from policies.graphpoint.configuration_graphpoint import GraphPointConfig
@@ -121,14 +121,8 @@ def keypoints_to_action(keypoints_cam: np.ndarray, gripper: np.ndarray,
                         cam_to_world: np.ndarray) -> np.ndarray:
     """(H, 6, 3) camera-frame keypoints + (H,) gripper -> (H, 7) absolute world actions, by
     Kabsch alignment of the reference keypoints (robot geometry) to each predicted set."""
-    from comani.sim.keypoints import pose_from_keypoints
-
-    rot_cw, trans_cw = cam_to_world[:3, :3], cam_to_world[:3, 3]
     actions = np.empty((len(keypoints_cam), 7))
-    for h, points in enumerate(keypoints_cam):
-        pos_cam, rot_cam, _ = pose_from_keypoints(points)
-        actions[h, :3] = rot_cw @ pos_cam + trans_cw
-        actions[h, 3:6] = matrix_to_rotvec(rot_cw @ rot_cam)
+    actions[:, :6] = keypoints_to_poses(keypoints_cam[None], cam_to_world[None])[0]
     actions[:, 6] = np.clip(gripper, -1.0, 1.0)
     return actions
 
@@ -520,6 +514,8 @@ class GraphPointModel(nn.Module):
             z = z - self.decode(z, history_tokens, memory_kv, mods, out_mods[i],
                                 memory_ok) / steps
         return z
+
+    # -- training --------------------------------------------------------------------------
 
     def compute_loss(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
         cfg = self.config

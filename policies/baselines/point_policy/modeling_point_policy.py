@@ -27,8 +27,6 @@ import numpy as np
 import torch
 from torch import nn
 
-from comani.sim.keypoints import pose_from_keypoints
-from comani.sim.rotations import matrix_to_rotvec
 from policies.baselines.base import (
     PROPRIO_KEYS,
     BaselineModel,
@@ -36,27 +34,12 @@ from policies.baselines.base import (
     last_frames,
 )
 from policies.baselines.point_policy.configuration_point_policy import PointPolicyConfig
-from policies.common.keypoints import commanded_keypoints
+from policies.common.keypoints import commanded_keypoints, keypoints_to_poses
 from policies.common.language import EmbeddingCache
 from policies.common.normalization import FeatureStats, Normalizer
 
 NUM_ACTOR_POINTS = 6
 POINT_KEYS = ("actor_points", "patient_points", "target_points")
-
-
-def keypoints_to_actions(points: np.ndarray, cam_to_world: np.ndarray) -> np.ndarray:
-    """(B, H, 6, 3) camera-frame keypoints + (B, 4, 4) extrinsics -> (B, H, 6) world-frame TCP
-    position and axis-angle, each the least-squares rigid fit of one step's keypoints."""
-    world = (np.einsum("bij,bhkj->bhki", cam_to_world[:, :3, :3], points)
-             + cam_to_world[:, None, None, :3, 3])
-    b, h = world.shape[:2]
-    poses = np.empty((b, h, 6))
-    for i in range(b):
-        for j in range(h):
-            pos, rot, _opening = pose_from_keypoints(world[i, j])
-            poses[i, j, :3] = pos
-            poses[i, j, 3:6] = matrix_to_rotvec(rot)
-    return poses
 
 
 def stride_points(points: torch.Tensor, count: int) -> torch.Tensor:
@@ -166,6 +149,6 @@ class PointPolicyModel(BaselineModel):
         points = self.normalizer.unnormalize("points", future).double().cpu().numpy()
         cam_to_world = batch["obs"]["cam_extrinsics"][:, -1].double().cpu().numpy()  # (B, 4, 4)
         actions = np.empty((*points.shape[:2], 7))
-        actions[..., :6] = keypoints_to_actions(points, cam_to_world)
+        actions[..., :6] = keypoints_to_poses(points, cam_to_world)
         actions[..., 6] = np.clip(gripper.double().cpu().numpy(), -1.0, 1.0)
         return actions
