@@ -13,6 +13,7 @@ an idle machine. Results go to ``benchmarks/results/bench_policy-<time>.json`` w
 count and load average, because on shared machines the load changes the numbers by a factor.
 
     python benchmarks/bench_policy.py --configs small,paper --calls 30
+    python benchmarks/bench_policy.py --configs paper --encoder-precision float32,bfloat16
 """
 
 from __future__ import annotations
@@ -57,7 +58,8 @@ def synthetic_observation(n_points: int = 32, seed: int = 0) -> dict[str, np.nda
     }
 
 
-def time_config(name: str, calls: int, warmup: int) -> dict[str, Any]:
+def time_config(name: str, calls: int, warmup: int,
+                encoder_precision: str = "float32") -> dict[str, Any]:
     import torch
 
     from comani.tasks import suite_tasks
@@ -65,7 +67,8 @@ def time_config(name: str, calls: int, warmup: int) -> dict[str, Any]:
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # "untrained model" is the point here
-        policy = make_policy(config=name, text_encoder="fake")
+        policy = make_policy(config=name, text_encoder="fake",
+                             encoder_precision=encoder_precision)
     task = suite_tasks("mod")[0]
     policy.reset(task.instruction, task.subtasks[0])
     obs = synthetic_observation()
@@ -82,8 +85,9 @@ def time_config(name: str, calls: int, warmup: int) -> dict[str, Any]:
     median = statistics.median(seconds)
     cfg = policy.model.config
     return {
-        "config": name, "d_model": cfg.d_model, "enc_layers": cfg.enc_layers,
-        "dec_layers": cfg.dec_layers, "n_points": cfg.n_points, "flow_steps": cfg.flow_steps,
+        "config": name, "encoder_precision": encoder_precision, "d_model": cfg.d_model,
+        "enc_layers": cfg.enc_layers, "dec_layers": cfg.dec_layers, "n_points": cfg.n_points,
+        "flow_steps": cfg.flow_steps,
         "parameters": sum(p.numel() for p in policy.model.parameters()),
         "median_ms": 1e3 * median, "p95_ms": 1e3 * float(np.percentile(seconds, 95)),
         "cpu_median_ms": 1e3 * statistics.median(cpu_seconds),
@@ -140,6 +144,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--threads", type=int, default=None,
                         help="torch threads (default: the policies' inference default, 1)")
+    parser.add_argument("--encoder-precision", default="float32",
+                        help="comma-separated: float32 and/or bfloat16 (the encoder only)")
     parser.add_argument("--train-steps", type=int, default=0,
                         help="also time this many training steps per config")
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
@@ -152,10 +158,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     args.threads = set_inference_threads(args.threads)
     load_before = os.getloadavg()
-    rows = [time_config(name.strip(), args.calls, args.warmup)
-            for name in args.configs.split(",") if name.strip()]
-    training = [time_training(name.strip(), args.train_steps)
-                for name in args.configs.split(",") if name.strip() and args.train_steps]
+    names = [name.strip() for name in args.configs.split(",") if name.strip()]
+    precisions = [p.strip() for p in args.encoder_precision.split(",") if p.strip()]
+    rows = [time_config(name, args.calls, args.warmup, precision)
+            for name in names for precision in precisions]
+    training = [time_training(name, args.train_steps) for name in names if args.train_steps]
     report = {"benchmark": "bench_policy", "comani": __version__, "torch": torch.__version__,
               "threads": args.threads, "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
               "cpu_count": os.cpu_count(),
@@ -166,7 +173,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         verdict = "meets" if row["meets_target"] else "MISSES"
         target = (f"{verdict} the {row['target_hz']} Hz target" if row["target_hz"]
                   else "no target for this size")
-        print(f"{row['config']:>6}: {row['median_ms']:7.1f} ms median, {row['p95_ms']:7.1f} ms "
+        print(f"{row['config']:>6} ({row['encoder_precision']} encoder): "
+              f"{row['median_ms']:7.1f} ms median, {row['p95_ms']:7.1f} ms "
               f"p95 per 10-action chunk -> {row['chunks_per_s']:5.1f} Hz ({target}); "
               f"CPU time {row['cpu_median_ms']:.1f} ms")
     for row in training:

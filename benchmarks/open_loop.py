@@ -81,16 +81,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--stride", type=int, default=10,
                         help="control steps between fed frames (the evaluator's chunk length)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--policy-arg", action="append", default=[],
+                        help="KEY=VALUE for the policy factory, as in comani evaluate")
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
     args = parser.parse_args(argv)
 
+    from cli.evaluate import parse_policy_args
     from policies.registry import make_policy
 
-    kwargs = {"checkpoint": args.checkpoint} if args.checkpoint else {}
+    kwargs = parse_policy_args(args.policy_arg)
+    if args.checkpoint:
+        kwargs["checkpoint"] = args.checkpoint
     policy = make_policy(args.policy, **kwargs)
     start = time.perf_counter()
     result = open_loop(policy, args.data, args.windows, args.history, args.stride, args.seed)
     result.update(policy=args.policy, checkpoint=args.checkpoint, data=str(args.data),
+                  policy_args=args.policy_arg,
                   seed=args.seed, wall_s=round(time.perf_counter() - start, 1))
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / f"open_loop-{args.policy}-{time.strftime('%Y%m%d-%H%M%S')}.json"

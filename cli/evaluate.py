@@ -159,11 +159,15 @@ def bench(
         None, "--graphpoint-sizes", help="Instead: GraphPoint's latency per 10-action chunk at "
         "these config sizes (e.g. small,paper; untrained weights, no simulator), against the "
         "20 Hz / 7.8 Hz targets (benchmarks/bench_policy.py)."),
+    encoder_precision: str = typer.Option(
+        "float32", "--encoder-precision", help="With --graphpoint-sizes: float32 and/or "
+        "bfloat16 (comma-separated) for GraphPoint's encoder."),
 ) -> None:
     """Episodes/min, env steps/s versus raw MuJoCo, and policy latency per call."""
     if graphpoint_sizes:
         _load_benchmark("bench_policy").main(
-            ["--configs", graphpoint_sizes, "--calls", str(calls), "--out", str(out)])
+            ["--configs", graphpoint_sizes, "--calls", str(calls), "--out", str(out),
+             "--encoder-precision", encoder_precision])
         return
     bench_eval = _load_benchmark("bench_eval")
     result = bench_eval.run_bench(suite=suite, policy=policy, checkpoint=checkpoint,

@@ -19,13 +19,18 @@ def train(
     variant: str | None = typer.Option(None, "--variant", help="Ablation variant (GraphPoint)."),
     resume: bool = typer.Option(True, "--resume/--no-resume", help="Continue from the latest "
                                 "checkpoint in --out."),
+    init_from: Path | None = typer.Option(
+        None, "--init-from", exists=True, help="Warm-start a new run from this checkpoint (same "
+        "policy and config; any data): train longer or fine-tune on more suites."),
 ) -> None:
     """Train a policy; checkpoints carry their config and the dataset hash, and training resumes."""
     from policies.registry import get_trainer
 
     trainer = get_trainer(policy)
+    warm_start = {"init_from": init_from} if init_from is not None else {}
     checkpoint = trainer(
-        data=list(data), config=config, steps=steps, out_dir=out, resume=resume, variant=variant
+        data=list(data), config=config, steps=steps, out_dir=out, resume=resume, variant=variant,
+        **warm_start,
     )
     typer.echo(f"checkpoint: {checkpoint}")
 

@@ -257,6 +257,28 @@ def test_policy_protocol_history_and_reset(data: Path) -> None:
     assert not np.allclose(policy.infer(_obs(data, 0, 0))["actions"], first["actions"])
 
 
+
+def test_bfloat16_encoder_keeps_the_memory_close_and_the_weights_untouched(data: Path) -> None:
+    from policies.graphpoint import GraphPointPolicy
+
+    model = _model(data)
+    exact, fast = GraphPointPolicy(model), GraphPointPolicy(model, encoder_dtype=torch.bfloat16)
+    assert model.frame_embed.dtype == torch.float32  # the bf16 copy is the policy's own
+    task = suite_tasks("act")[0]
+    for policy in (exact, fast):
+        policy.reset(task.instruction, task.subtasks[0])
+        actions = policy.infer(_obs(data))["actions"]
+        assert actions.shape == (10, 7) and np.isfinite(actions).all()
+    geo = model.normalize_points(model.geometry(exact._window()))
+    has_target = torch.tensor([True])
+    memory, ok, _ = exact._encode(geo, has_target)
+    memory_bf16, ok_bf16, _ = fast._encode(geo, has_target)
+    assert memory_bf16.dtype == torch.float32 and torch.equal(ok, ok_bf16)
+    error = (memory_bf16 - memory).norm() / memory.norm()
+    assert 0 < error < 0.05  # rounded (so it did run in bf16), but close
+    with pytest.raises(ValueError, match="encoder_precision"):
+        make_policy(config="tiny", encoder_precision="float16")
+
 # -- training, checkpoints -----------------------------------------------------------------
 
 def test_checkpoint_round_trip_resume_and_mismatch(data: Path, tmp_path: Path) -> None:

@@ -237,6 +237,23 @@ def test_resume_refuses_another_config_or_dataset(tmp_path: Path) -> None:
         load_checkpoint(tmp_path, policy="other")
 
 
+
+def test_init_from_warm_starts_new_data_and_refuses_another_model(tmp_path: Path) -> None:
+    first = load_checkpoint(_run(tmp_path / "a", 60).checkpoint)
+    cfg = TrainConfig(steps=10, batch_size=16, lr=0.1, warmup_steps=0, save_every=10, log_every=5)
+    fresh = train_loop(Regression(), Pairs(seed=1), cfg, tmp_path / "fresh", policy="toy",
+                       config={"width": 4}, dataset_hash="other-data")
+    warm = train_loop(Regression(), Pairs(seed=1), cfg, tmp_path / "b", policy="toy",
+                      config={"width": 4}, dataset_hash="other-data", init_from=first)
+    assert warm.history[0]["loss"] < 0.2 * fresh.history[0]["loss"]  # starts from fitted weights
+    state = load_checkpoint(warm.checkpoint)
+    assert state["step"] == 10 and state["init_from"]["step"] == 60  # own steps, lineage kept
+    assert json.loads((tmp_path / "b" / "run.json").read_text())["init_from"]["dataset_hash"] \
+        == "abc"
+    with pytest.raises(CheckpointMismatchError, match="config.width"):
+        train_loop(Regression(), Pairs(), cfg, tmp_path / "c", policy="toy",
+                   config={"width": 8}, dataset_hash="abc", init_from=first)
+
 # -- open-loop fit (benchmarks/open_loop.py) --------------------------------------------------
 
 class _HoldPolicy:

@@ -357,15 +357,17 @@ def build_embeddings(encoder: str, extra: Iterable[str] = ()) -> EmbeddingCache:
 def train_baseline(policy: str, model_cls: type[BaselineModel], presets: Mapping[str, Any],
                    data: Any, config: str | BaselineConfig = "small", steps: int | None = None,
                    out_dir: Any = "runs/train", resume: bool = True,
-                   variant: str | None = None, **train_overrides: Any) -> Any:
-    """Fit normalisation, cache instruction embeddings, run the shared training loop.
+                   variant: str | None = None, init_from: Any = None,
+                   **train_overrides: Any) -> Any:
+    """Fit normalisation, cache instruction embeddings, run the shared training loop
+    (``init_from``: warm-start from a checkpoint, keeping its normaliser and embeddings).
 
     Returns the path of the final checkpoint, which carries everything ``make_policy`` needs.
     """
     from pathlib import Path
 
     from policies.common.dataset import WindowDataset
-    from policies.common.training import TrainConfig, train_loop
+    from policies.common.training import TrainConfig, load_checkpoint, train_loop
 
     if variant:
         raise ValueError(f"{policy} has no variants (got {variant!r}); ablation variants are "
@@ -377,8 +379,13 @@ def train_baseline(policy: str, model_cls: type[BaselineModel], presets: Mapping
                             n_obs=cfg.n_obs_steps, horizon=cfg.horizon,
                             obs_stride=cfg.obs_stride, split="train",
                             lazy_keys=keys & LAZY_KEYS)
-    normalizer = model_cls.fit_normalizer(dataset)
-    embeddings = build_embeddings(cfg.text_encoder, [d.instruction for d in dataset.demos])
+    init = load_checkpoint(init_from, policy=policy) if init_from is not None else None
+    if init is not None:
+        normalizer = Normalizer.from_state_dict(init["extra"]["normalizer"])
+        embeddings = EmbeddingCache.from_state_dict(init["extra"]["embeddings"])
+    else:
+        normalizer = model_cls.fit_normalizer(dataset)
+        embeddings = build_embeddings(cfg.text_encoder, [d.instruction for d in dataset.demos])
     torch.manual_seed(cfg.seed)
     model = model_cls(cfg, normalizer, embeddings)
     # one intra-op thread unless told otherwise: on a shared 2-core machine two threads made
@@ -393,7 +400,7 @@ def train_baseline(policy: str, model_cls: type[BaselineModel], presets: Mapping
                         extra={"normalizer": normalizer.state_dict(),
                                "embeddings": embeddings.state_dict(),
                                "train_summary": dataset.summary()},
-                        resume=resume)
+                        resume=resume, init_from=init)
     return result.checkpoint
 
 

@@ -198,6 +198,7 @@ def train_loop(
     dataset_hash: str,
     extra: Mapping[str, Any] | None = None,
     resume: bool = True,
+    init_from: Mapping[str, Any] | None = None,
 ) -> TrainResult:
     """Optimise ``model.compute_loss`` for ``cfg.steps`` steps; return the final checkpoint.
 
@@ -206,6 +207,10 @@ def train_loop(
 
     ``config`` is the model's config as a plain dict and ``extra`` anything inference needs
     besides the weights (normaliser, embedding cache); both go into every checkpoint.
+
+    ``init_from`` (a loaded checkpoint, see :func:`load_checkpoint`) warm-starts a new run from
+    its weights - same policy, code and model config, any data - with a fresh optimiser and
+    schedule; it is ignored when ``out_dir`` already holds a checkpoint to resume.
     """
     out_dir = Path(out_dir)
     checkpoint_dir(out_dir).mkdir(parents=True, exist_ok=True)
@@ -234,11 +239,21 @@ def train_loop(
         step = int(state["step"])
         if step >= cfg.steps:
             return TrainResult(previous, step)
+        lineage = state.get("init_from")
     else:
         torch.manual_seed(cfg.seed)
+        lineage = None
+        if init_from is not None:
+            check_compatible(init_from, policy=policy, version=version, config=config)
+            model.load_state_dict(init_from["model"])  # copy_ casts exported float16 weights
+            lineage = {"path": init_from.get("exported_from") or init_from.get("path"),
+                       "step": init_from.get("step"),
+                       "dataset_hash": init_from.get("dataset_hash"),
+                       "init_from": init_from.get("init_from")}
     (out_dir / "run.json").write_text(json.dumps(
         {"policy": policy, "code_version": version, "config": dict(config),
-         "train_config": cfg.to_dict(), "dataset_hash": dataset_hash}, indent=2, default=str))
+         "train_config": cfg.to_dict(), "dataset_hash": dataset_hash, "init_from": lineage},
+        indent=2, default=str))
 
     def save(at_step: int) -> Path:
         path = checkpoint_dir(out_dir) / f"step_{at_step:06d}.pt"
@@ -247,7 +262,7 @@ def train_loop(
             "config": dict(config), "train_config": cfg.to_dict(), "dataset_hash": dataset_hash,
             "step": at_step, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
             "scheduler": scheduler.state_dict(), "torch_rng": torch.get_rng_state(),
-            "extra": dict(extra or {}),
+            "extra": dict(extra or {}), "init_from": lineage,
         }, path)
         for old in sorted(checkpoint_dir(out_dir).glob("step_*.pt"))[:-max(cfg.keep_last, 1)]:
             old.unlink()

@@ -47,13 +47,23 @@ def load_model(checkpoint: str | Path) -> GraphPointModel:
 
 def make_policy(checkpoint: str | Path | None = None, variant: str | None = None,
                 seed: int = 0, device: str = "cpu", config: str | None = None,
-                threads: int | None = None, **overrides: Any) -> GraphPointPolicy:
+                threads: int | None = None, encoder_precision: str = "float32",
+                **overrides: Any) -> GraphPointPolicy:
     """A :class:`GraphPointPolicy`; ``variant`` must match the checkpoint's when both are given.
 
     Without a checkpoint and without ``config`` this is the shipped checkpoint (full variant).
     ``threads`` is the torch thread count (default 1 per process, see policies.common.runtime).
+    ``encoder_precision="bfloat16"`` runs the encoder in bfloat16 (faster on CPUs with bf16
+    matrix units; docs/graphpoint.md has the speed and the accuracy cost).
     """
+    import torch
+
     from policies.common.runtime import set_inference_threads
+
+    precisions = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+    if encoder_precision not in precisions:
+        raise ValueError(f"encoder_precision={encoder_precision!r}; choose one of "
+                         f"{', '.join(precisions)}")
 
     set_inference_threads(threads)
     if checkpoint is None and config is None:
@@ -80,4 +90,5 @@ def make_policy(checkpoint: str | Path | None = None, variant: str | None = None
                       "wiring checks only); pass checkpoint=PATH for real results", stacklevel=2)
         cfg = get_config(config or "small", variant, **overrides)
         model = GraphPointModel(cfg, build_language_cache(cfg))
-    return GraphPointPolicy(model.to(device), seed=seed)
+    return GraphPointPolicy(model.to(device), seed=seed,
+                            encoder_dtype=precisions[encoder_precision])

@@ -19,6 +19,7 @@ Data flow of one sample (B = batch, T = n_obs frames, N = points per entity, H =
 
 from __future__ import annotations
 
+import copy
 import math
 from collections import deque
 from collections.abc import Mapping
@@ -575,9 +576,14 @@ class GraphPointPolicy:
     apart (the evaluator's default of executing the whole chunk) to match the training windows.
     """
 
-    def __init__(self, model: GraphPointModel, seed: int = 0) -> None:
+    def __init__(self, model: GraphPointModel, seed: int = 0,
+                 encoder_dtype: torch.dtype = torch.float32) -> None:
         self.model = model.eval()
         self.seed = seed
+        # Optional low-precision copy for the encoder only: its matrices are large enough for
+        # bfloat16 matrix units to pay off, while the flow decoder stays in float32.
+        self._encoder = model if encoder_dtype == torch.float32 else (
+            copy.deepcopy(model).to(encoder_dtype).eval())
         cfg = model.config
         self.observation_keys = frozenset({"actor_points", "patient_points", "target_points",
                                            "cam_extrinsics"})
@@ -611,6 +617,16 @@ class GraphPointPolicy:
         return {k: torch.as_tensor(np.stack([f[k] for f in frames]), device=self.device)[None]
                 for k in frames[0]}
 
+    def _encode(self, geo: Mapping[str, torch.Tensor], has_target: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        assert self._lang is not None
+        dtype = self._encoder.frame_embed.dtype
+        if dtype == self._lang.dtype:
+            return self._encoder.encode(geo, self._lang, has_target)
+        cast = {k: v.to(dtype) if v.is_floating_point() else v for k, v in geo.items()}
+        memory, memory_ok, cls = self._encoder.encode(cast, self._lang.to(dtype), has_target)
+        return memory.to(self._lang.dtype), memory_ok, cls.to(self._lang.dtype)
+
     @torch.inference_mode()
     def infer(self, obs: Mapping[str, Any]) -> dict[str, Any]:
         if self._task is None or self._lang is None:
@@ -626,7 +642,7 @@ class GraphPointPolicy:
         has_target = torch.tensor([self._task["has_target"][0]], device=self.device)
         geo = model.geometry(self._window())
         normed = model.normalize_points(geo)
-        memory, memory_ok, cls = model.encode(normed, self._lang, has_target)
+        memory, memory_ok, cls = self._encode(normed, has_target)
         patient = model.patient_summary(cls)
         if self._start_reference is None:  # first call after reset = the subtask's first frame
             self._start_reference = patient

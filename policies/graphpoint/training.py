@@ -85,18 +85,24 @@ def default_out_dir(config: GraphPointConfig) -> Path:
 
 def train(data: str | Path | Sequence[str | Path], config: str | GraphPointConfig = "small",
           steps: int | None = None, out_dir: str | Path | None = None, resume: bool = True,
-          variant: str | None = None, **overrides: Any) -> Path:
+          variant: str | None = None, init_from: str | Path | None = None,
+          **overrides: Any) -> Path:
     """Train (or resume) GraphPoint; returns the final checkpoint path.
 
-    ``overrides`` set config fields (``batch_size=8``, ``text_encoder="fake"``, ...).
+    ``init_from`` warm-starts from another run's checkpoint of the same config (continuing
+    training, or fine-tuning on more data) with its normaliser and embeddings, so the weights
+    see inputs scaled as they were trained on. ``overrides`` set config fields
+    (``batch_size=8``, ``text_encoder="fake"``, ...).
     """
     cfg = get_config(config, variant, **overrides)
     torch.manual_seed(TRAIN_SEED)  # reproducible initial weights and point subsets
     out_dir = Path(out_dir) if out_dir is not None else default_out_dir(cfg)
     dataset = make_dataset(data, cfg)
     previous = latest_checkpoint(out_dir) if resume else None
-    if previous is not None:  # resume with the run's own statistics and embeddings
-        extra = load_checkpoint(previous, policy=POLICY_NAME)["extra"]
+    init = load_checkpoint(init_from, policy=POLICY_NAME) if init_from is not None else None
+    stats_from = load_checkpoint(previous, POLICY_NAME) if previous is not None else init
+    if stats_from is not None:  # the run's (or the warm start's) statistics and embeddings
+        extra = stats_from["extra"]
         language = EmbeddingCache.from_state_dict(extra["language"])
         model = GraphPointModel(cfg, language, Normalizer.from_state_dict(extra["normalizer"]))
     else:
@@ -107,7 +113,7 @@ def train(data: str | Path | Sequence[str | Path], config: str | GraphPointConfi
                                threads=cfg.threads, seed=TRAIN_SEED)
     result = train_loop(
         model, dataset, train_config, out_dir, policy=POLICY_NAME, config=cfg.to_dict(),
-        dataset_hash=dataset.fingerprint(), resume=resume,
+        dataset_hash=dataset.fingerprint(), resume=resume, init_from=init,
         extra={"normalizer": model.normalizer.state_dict(),
                "language": model.language.state_dict(), "dataset": dataset.summary()},
     )
