@@ -58,8 +58,8 @@ def synthetic_observation(n_points: int = 32, seed: int = 0) -> dict[str, np.nda
     }
 
 
-def time_config(name: str, calls: int, warmup: int,
-                encoder_precision: str = "float32") -> dict[str, Any]:
+def time_config(name: str, calls: int, warmup: int, encoder_precision: str = "float32",
+                threads: int | None = None) -> dict[str, Any]:
     import torch
 
     from comani.tasks import suite_tasks
@@ -67,7 +67,7 @@ def time_config(name: str, calls: int, warmup: int,
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # "untrained model" is the point here
-        policy = make_policy(config=name, text_encoder="fake",
+        policy = make_policy(config=name, text_encoder="fake", threads=threads,
                              encoder_precision=encoder_precision)
     task = suite_tasks("mod")[0]
     policy.reset(task.instruction, task.subtasks[0])
@@ -85,7 +85,8 @@ def time_config(name: str, calls: int, warmup: int,
     median = statistics.median(seconds)
     cfg = policy.model.config
     return {
-        "config": name, "encoder_precision": encoder_precision, "d_model": cfg.d_model,
+        "config": name, "encoder_precision": encoder_precision, "threads": torch.get_num_threads(),
+        "d_model": cfg.d_model,
         "enc_layers": cfg.enc_layers, "dec_layers": cfg.dec_layers, "n_points": cfg.n_points,
         "flow_steps": cfg.flow_steps,
         "parameters": sum(p.numel() for p in policy.model.parameters()),
@@ -160,7 +161,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     load_before = os.getloadavg()
     names = [name.strip() for name in args.configs.split(",") if name.strip()]
     precisions = [p.strip() for p in args.encoder_precision.split(",") if p.strip()]
-    rows = [time_config(name, args.calls, args.warmup, precision)
+    rows = [time_config(name, args.calls, args.warmup, precision, args.threads)
             for name in names for precision in precisions]
     training = [time_training(name, args.train_steps) for name in names if args.train_steps]
     report = {"benchmark": "bench_policy", "comani": __version__, "torch": torch.__version__,
@@ -173,7 +174,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         verdict = "meets" if row["meets_target"] else "MISSES"
         target = (f"{verdict} the {row['target_hz']} Hz target" if row["target_hz"]
                   else "no target for this size")
-        print(f"{row['config']:>6} ({row['encoder_precision']} encoder): "
+        print(f"{row['config']:>6} ({row['encoder_precision']} encoder, {row['threads']} "
+              f"thread(s)): "
               f"{row['median_ms']:7.1f} ms median, {row['p95_ms']:7.1f} ms "
               f"p95 per 10-action chunk -> {row['chunks_per_s']:5.1f} Hz ({target}); "
               f"CPU time {row['cpu_median_ms']:.1f} ms")

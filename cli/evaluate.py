@@ -162,12 +162,15 @@ def bench(
     encoder_precision: str = typer.Option(
         "float32", "--encoder-precision", help="With --graphpoint-sizes: float32 and/or "
         "bfloat16 (comma-separated) for GraphPoint's encoder."),
+    threads: int | None = typer.Option(None, "--threads", help="With --graphpoint-sizes: torch "
+                                       "threads (default: the inference default, 1)."),
 ) -> None:
     """Episodes/min, env steps/s versus raw MuJoCo, and policy latency per call."""
     if graphpoint_sizes:
         _load_benchmark("bench_policy").main(
             ["--configs", graphpoint_sizes, "--calls", str(calls), "--out", str(out),
-             "--encoder-precision", encoder_precision])
+             "--encoder-precision", encoder_precision,
+             *(["--threads", str(threads)] if threads else [])])
         return
     bench_eval = _load_benchmark("bench_eval")
     result = bench_eval.run_bench(suite=suite, policy=policy, checkpoint=checkpoint,

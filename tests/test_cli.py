@@ -71,3 +71,19 @@ def test_bench_graphpoint_sizes_times_the_policy_alone(capsys, tmp_path):
     (path,) = tmp_path.glob("bench_policy-*.json")
     (row,) = json.loads(path.read_text())["results"]
     assert row["config"] == "tiny" and row["median_ms"] > 0
+
+
+def test_bench_graphpoint_sizes_honours_threads_and_encoder_precision(capsys, tmp_path):
+    import torch
+
+    try:
+        code, out, _ = run(capsys, "bench", "--graphpoint-sizes", "tiny", "--calls", "2",
+                           "--threads", "2", "--encoder-precision", "float32,bfloat16",
+                           "--out", str(tmp_path))
+    finally:
+        torch.set_num_threads(1)
+    assert code == 0, out
+    (path,) = tmp_path.glob("bench_policy-*.json")
+    rows = json.loads(path.read_text())["results"]
+    assert [(r["encoder_precision"], r["threads"]) for r in rows] == [("float32", 2),
+                                                                      ("bfloat16", 2)]
