@@ -14,6 +14,7 @@ count and load average, because on shared machines the load changes the numbers 
 
     python benchmarks/bench_policy.py --configs small,paper --calls 30
     python benchmarks/bench_policy.py --configs paper --encoder-precision float32,bfloat16
+    python benchmarks/bench_policy.py --configs small,paper --freeze yes,no
 """
 
 from __future__ import annotations
@@ -59,7 +60,7 @@ def synthetic_observation(n_points: int = 32, seed: int = 0) -> dict[str, np.nda
 
 
 def time_config(name: str, calls: int, warmup: int, encoder_precision: str = "float32",
-                threads: int | None = None) -> dict[str, Any]:
+                threads: int | None = None, freeze: bool = True) -> dict[str, Any]:
     import torch
 
     from comani.tasks import suite_tasks
@@ -68,7 +69,7 @@ def time_config(name: str, calls: int, warmup: int, encoder_precision: str = "fl
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # "untrained model" is the point here
         policy = make_policy(config=name, text_encoder="fake", threads=threads,
-                             encoder_precision=encoder_precision)
+                             encoder_precision=encoder_precision, freeze=freeze)
     task = suite_tasks("mod")[0]
     policy.reset(task.instruction, task.subtasks[0])
     obs = synthetic_observation()
@@ -85,8 +86,8 @@ def time_config(name: str, calls: int, warmup: int, encoder_precision: str = "fl
     median = statistics.median(seconds)
     cfg = policy.model.config
     return {
-        "config": name, "encoder_precision": encoder_precision, "threads": torch.get_num_threads(),
-        "d_model": cfg.d_model,
+        "config": name, "encoder_precision": encoder_precision, "freeze": freeze,
+        "threads": torch.get_num_threads(), "d_model": cfg.d_model,
         "enc_layers": cfg.enc_layers, "dec_layers": cfg.dec_layers, "n_points": cfg.n_points,
         "flow_steps": cfg.flow_steps,
         "parameters": sum(p.numel() for p in policy.model.parameters()),
@@ -147,6 +148,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                         help="torch threads (default: the policies' inference default, 1)")
     parser.add_argument("--encoder-precision", default="float32",
                         help="comma-separated: float32 and/or bfloat16 (the encoder only)")
+    parser.add_argument("--freeze", default="yes",
+                        help="comma-separated: yes (the policy's default: TorchScript-frozen "
+                             "encoder and flow integration) and/or no (eager)")
     parser.add_argument("--train-steps", type=int, default=0,
                         help="also time this many training steps per config")
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
@@ -161,8 +165,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     load_before = os.getloadavg()
     names = [name.strip() for name in args.configs.split(",") if name.strip()]
     precisions = [p.strip() for p in args.encoder_precision.split(",") if p.strip()]
-    rows = [time_config(name, args.calls, args.warmup, precision, args.threads)
-            for name in names for precision in precisions]
+    choices = {"yes": True, "no": False}
+    try:
+        freezes = [choices[f.strip()] for f in args.freeze.split(",") if f.strip()]
+    except KeyError as bad:
+        parser.error(f"--freeze {bad}: give yes, no or yes,no")
+    rows = [time_config(name, args.calls, args.warmup, precision, args.threads, freeze)
+            for name in names for precision in precisions for freeze in freezes]
     training = [time_training(name, args.train_steps) for name in names if args.train_steps]
     report = {"benchmark": "bench_policy", "comani": __version__, "torch": torch.__version__,
               "threads": args.threads, "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
@@ -174,8 +183,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         verdict = "meets" if row["meets_target"] else "MISSES"
         target = (f"{verdict} the {row['target_hz']} Hz target" if row["target_hz"]
                   else "no target for this size")
-        print(f"{row['config']:>6} ({row['encoder_precision']} encoder, {row['threads']} "
-              f"thread(s)): "
+        frozen = ", frozen" if row["freeze"] else ""
+        print(f"{row['config']:>6} ({row['encoder_precision']} encoder{frozen}, "
+              f"{row['threads']} thread(s)): "
               f"{row['median_ms']:7.1f} ms median, {row['p95_ms']:7.1f} ms "
               f"p95 per 10-action chunk -> {row['chunks_per_s']:5.1f} Hz ({target}); "
               f"CPU time {row['cpu_median_ms']:.1f} ms")

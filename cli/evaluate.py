@@ -164,12 +164,14 @@ def bench(
         "bfloat16 (comma-separated) for GraphPoint's encoder."),
     threads: int | None = typer.Option(None, "--threads", help="With --graphpoint-sizes: torch "
                                        "threads (default: the inference default, 1)."),
+    freeze: str = typer.Option("yes", "--freeze", help="With --graphpoint-sizes: yes (default: "
+                               "TorchScript-frozen encoder and flow) and/or no (eager)."),
 ) -> None:
     """Episodes/min, env steps/s versus raw MuJoCo, and policy latency per call."""
     if graphpoint_sizes:
         _load_benchmark("bench_policy").main(
             ["--configs", graphpoint_sizes, "--calls", str(calls), "--out", str(out),
-             "--encoder-precision", encoder_precision,
+             "--encoder-precision", encoder_precision, "--freeze", freeze,
              *(["--threads", str(threads)] if threads else [])])
         return
     bench_eval = _load_benchmark("bench_eval")

@@ -228,6 +228,26 @@ def test_each_variant_trains_and_acts(data: Path, variant: str | None) -> None:
             assert actions.shape == (10, 7) and 0.0 <= progress <= 1.0
 
 
+
+@pytest.mark.parametrize("variant", [None, *VARIANTS])
+def test_frozen_policy_acts_like_the_eager_one(data: Path, variant: str | None) -> None:
+    from policies.graphpoint import GraphPointPolicy
+
+    model = _model(data, variant)
+    torch.manual_seed(0)
+    with torch.no_grad():  # off the zero-gate initialisation, so every path shapes the output
+        for param in model.parameters():
+            param.add_(0.05 * torch.randn_like(param))
+    eager, frozen = GraphPointPolicy(model, freeze=False), GraphPointPolicy(model, freeze=True)
+    for task in (suite_tasks("act")[0], suite_tasks("act")[3]):  # put, rotate (no target)
+        for policy in (eager, frozen):
+            policy.reset(task.instruction, task.subtasks[0])
+        for t in range(3):
+            want, got = eager.infer(_obs(data, 0, t)), frozen.infer(_obs(data, 0, t))
+            np.testing.assert_allclose(got["actions"], want["actions"], atol=1e-4)
+            assert got["progress"] == pytest.approx(want["progress"], abs=1e-5)
+    assert len(frozen._frozen) == 2 and not eager._frozen  # one encoder + one flow graph
+
 def make_policy_from(model: GraphPointModel):
     from policies.graphpoint import GraphPointPolicy
 

@@ -48,13 +48,16 @@ def load_model(checkpoint: str | Path) -> GraphPointModel:
 def make_policy(checkpoint: str | Path | None = None, variant: str | None = None,
                 seed: int = 0, device: str = "cpu", config: str | None = None,
                 threads: int | None = None, encoder_precision: str = "float32",
-                **overrides: Any) -> GraphPointPolicy:
+                freeze: bool = True, **overrides: Any) -> GraphPointPolicy:
     """A :class:`GraphPointPolicy`; ``variant`` must match the checkpoint's when both are given.
 
     Without a checkpoint and without ``config`` this is the shipped checkpoint (full variant).
     ``threads`` is the torch thread count (default 1 per process, see policies.common.runtime).
     ``encoder_precision="bfloat16"`` runs the encoder in bfloat16 (faster on CPUs with bf16
-    matrix units; docs/graphpoint.md has the speed and the accuracy cost).
+    matrix units; docs/graphpoint.md has the speed and the accuracy cost). ``freeze`` (on by
+    default) traces and freezes the encoder and the flow integration with TorchScript on the
+    first call (same outputs up to float rounding, much less per-operation overhead at batch
+    1); ``freeze=False`` runs them eagerly.
     """
     import torch
 
@@ -91,4 +94,4 @@ def make_policy(checkpoint: str | Path | None = None, variant: str | None = None
         cfg = get_config(config or "small", variant, **overrides)
         model = GraphPointModel(cfg, build_language_cache(cfg))
     return GraphPointPolicy(model.to(device), seed=seed,
-                            encoder_dtype=precisions[encoder_precision])
+                            encoder_dtype=precisions[encoder_precision], freeze=freeze)

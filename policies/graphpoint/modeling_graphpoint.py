@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import copy
 import math
+import warnings
 from collections import deque
 from collections.abc import Mapping
 from typing import Any
@@ -495,15 +496,24 @@ class GraphPointModel(nn.Module):
     @torch.no_grad()
     def sample(self, history: torch.Tensor, memory: torch.Tensor, memory_ok: torch.Tensor,
                lang: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Integrate the flow from noise at tau=1 to a trajectory at tau=0 (Euler steps).
+        """Integrate the flow from noise at tau=1 to a trajectory at tau=0 (Euler steps)."""
+        return self.integrate(self.noise(history.shape[0], generator).to(history.device),
+                              history, memory, memory_ok, lang)
+
+    def noise(self, batch: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """The flow's starting point at tau=1 (drawn on the CPU, so seeds agree across devices)."""
+        return torch.randn(batch, self.config.horizon, self.config.target_dim,
+                           generator=generator, device="cpu")
+
+    def integrate(self, z: torch.Tensor, history: torch.Tensor, memory: torch.Tensor,
+                  memory_ok: torch.Tensor, lang: torch.Tensor) -> torch.Tensor:
+        """Euler-integrate noise ``z`` (tau=1) to a trajectory (tau=0).
 
         Same result as calling :meth:`velocity` per step; what does not change between steps
         (history tokens, memory keys/values) is computed once, and the conditioning of all
         steps in one batch.
         """
         b, steps = history.shape[0], self.config.flow_steps
-        z = torch.randn(b, self.config.horizon, self.config.target_dim, generator=generator,
-                        device="cpu").to(history.device)
         taus = 1.0 - torch.arange(steps, device=history.device) / steps
         cond = self.flow_condition(lang.repeat(steps, 1), taus.repeat_interleave(b))
         per_step = [[m.split(b) for m in block.modulations(cond)] for block in self.decoder]
@@ -567,6 +577,48 @@ class GraphPointModel(nn.Module):
 # The policy (comani.protocol.Policy)
 # ------------------------------------------------------------------------------------------
 
+class _EncodeGraph(nn.Module):
+    """:meth:`GraphPointModel.encode` on plain tensors, so TorchScript can trace and freeze it."""
+
+    def __init__(self, model: GraphPointModel) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, actor: torch.Tensor, patient: torch.Tensor, target: torch.Tensor,
+                lang: torch.Tensor, has_target: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        return self.model.encode({"actor": actor, "patient": patient, "target": target}, lang,
+                                 has_target)
+
+
+class _IntegrateGraph(nn.Module):
+    """:meth:`GraphPointModel.integrate` as a module's forward, for tracing."""
+
+    def __init__(self, model: GraphPointModel) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, z: torch.Tensor, history: torch.Tensor, memory: torch.Tensor,
+                memory_ok: torch.Tensor, lang: torch.Tensor) -> torch.Tensor:
+        return self.model.integrate(z, history, memory, memory_ok, lang)
+
+
+def freeze_graph(module: nn.Module, example: tuple[torch.Tensor, ...]) -> torch.jit.ScriptModule:
+    """Trace ``module`` on ``example`` inputs, fold its weights in and let TorchScript fuse
+    and pre-pack them (``optimize_for_inference``). Valid for inputs of the example's shapes;
+    at batch size 1 this removes most of eager PyTorch's per-operation overhead.
+
+    TorchScript is deprecated in favour of ``torch.compile``, which was measured here to compile
+    for over a minute per process and run no faster on this CPU; torch is pinned, and
+    ``freeze=False`` keeps the eager path. The tracer's warnings are about Python ints taken
+    from shapes, which the per-shape cache in :class:`GraphPointPolicy` makes safe."""
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        traced = torch.jit.trace(module.eval(), example, check_trace=False)
+        return torch.jit.optimize_for_inference(torch.jit.freeze(traced))
+
+
 class GraphPointPolicy:
     """Runs a :class:`GraphPointModel` in closed loop: keeps its own ``n_obs``-frame history
     (padded with the first frame after a reset, as training windows are clamped at frame 0)
@@ -577,13 +629,17 @@ class GraphPointPolicy:
     """
 
     def __init__(self, model: GraphPointModel, seed: int = 0,
-                 encoder_dtype: torch.dtype = torch.float32) -> None:
+                 encoder_dtype: torch.dtype = torch.float32, freeze: bool = True) -> None:
         self.model = model.eval()
         self.seed = seed
         # Optional low-precision copy for the encoder only: its matrices are large enough for
         # bfloat16 matrix units to pay off, while the flow decoder stays in float32.
         self._encoder = model if encoder_dtype == torch.float32 else (
             copy.deepcopy(model).to(encoder_dtype).eval())
+        #: Trace-and-freeze the encoder and the flow integration on the first call with each
+        #: input shape; same outputs up to float rounding, far less per-operation overhead.
+        self.freeze = freeze
+        self._frozen: dict[tuple[Any, ...], torch.jit.ScriptModule] = {}
         cfg = model.config
         self.observation_keys = frozenset({"actor_points", "patient_points", "target_points",
                                            "cam_extrinsics"})
@@ -627,6 +683,31 @@ class GraphPointPolicy:
         memory, memory_ok, cls = self._encoder.encode(cast, self._lang.to(dtype), has_target)
         return memory.to(self._lang.dtype), memory_ok, cls.to(self._lang.dtype)
 
+    def _encode_frozen(self, geo: Mapping[str, torch.Tensor], has_target: torch.Tensor
+                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        assert self._lang is not None
+        dtype = self._encoder.frame_embed.dtype
+        args = (*(geo[k].to(dtype) for k in ("actor", "patient", "target")),
+                self._lang.to(dtype), has_target)
+        memory, memory_ok, cls = self._frozen_graph(_EncodeGraph(self._encoder), args)(*args)
+        return memory.to(self._lang.dtype), memory_ok, cls.to(self._lang.dtype)
+
+    def _frozen_graph(self, module: nn.Module, args: tuple[torch.Tensor, ...]
+                      ) -> torch.jit.ScriptModule:
+        key = (type(module).__name__, *(tuple(a.shape) for a in args))
+        if key not in self._frozen:
+            self._frozen[key] = freeze_graph(module, args)
+        return self._frozen[key]
+
+    def _sample(self, history: torch.Tensor, memory: torch.Tensor, memory_ok: torch.Tensor
+                ) -> torch.Tensor:
+        assert self._lang is not None
+        if not self.freeze:
+            return self.model.sample(history, memory, memory_ok, self._lang, self._generator)
+        args = (self.model.noise(1, self._generator).to(history.device), history, memory,
+                memory_ok, self._lang)
+        return self._frozen_graph(_IntegrateGraph(self.model), args)(*args)
+
     @torch.inference_mode()
     def infer(self, obs: Mapping[str, Any]) -> dict[str, Any]:
         if self._task is None or self._lang is None:
@@ -642,14 +723,14 @@ class GraphPointPolicy:
         has_target = torch.tensor([self._task["has_target"][0]], device=self.device)
         geo = model.geometry(self._window())
         normed = model.normalize_points(geo)
-        memory, memory_ok, cls = self._encode(normed, has_target)
+        encode = self._encode_frozen if self.freeze else self._encode
+        memory, memory_ok, cls = encode(normed, has_target)
         patient = model.patient_summary(cls)
         if self._start_reference is None:  # first call after reset = the subtask's first frame
             self._start_reference = patient
         reference = model.target_summary(cls) if has_target[0] else self._start_reference
         progress = torch.sigmoid(model.progress(patient, reference, self._lang))
-        z = model.sample(normed["actor"].flatten(2), memory, memory_ok, self._lang,
-                         self._generator)
+        z = self._sample(normed["actor"].flatten(2), memory, memory_ok)
         if "target" in model.normalizer:
             z = model.normalizer.unnormalize("target", z)
         trajectory = z[0].cpu().numpy().astype(np.float64)
