@@ -127,7 +127,7 @@ def _print_comparisons(console, episodes, metric: str | None) -> None:
                 continue
             unmatched = result.unmatched_a + result.unmatched_b
             extra = f" ({unmatched} unpaired episodes ignored)" if unmatched else ""
-            console.print(f"{Suite(suite_name).title}: {result.summary()}{extra}")
+            console.print(f"{Suite(suite_name).title}: {result.summary()}{extra}", markup=False)
 
 
 def register(app: typer.Typer) -> None:

@@ -385,6 +385,7 @@ def to_rich(table: ResultTable, width: int | None = None) -> list:
     """Rich tables for the terminal, split at group boundaries (Mean | ID | OOD, ...) so that
     each fits in ``width`` characters instead of rich dropping or squeezing columns."""
     from rich import box
+    from rich.markup import escape
     from rich.table import Table
 
     best = table.best()
@@ -409,7 +410,8 @@ def to_rich(table: ResultTable, width: int | None = None) -> list:
             if row.paper and not previous_paper and i > 0:
                 rich_table.add_section()
             previous_paper = row.paper
-            cells = [row.label] + ([row.switch] if table.switch_column else [])
+            # labels are data (run names like "graphpoint ES [run-dir]"), not Rich markup
+            cells = [escape(row.label)] + ([row.switch] if table.switch_column else [])
             for j in indices:
                 text = row.cells[j].text()
                 cells.append(f"[bold]{text}[/bold]" if (i, j) in best else text)
@@ -420,6 +422,7 @@ def to_rich(table: ResultTable, width: int | None = None) -> list:
 
 def intervals_table(episodes: pd.DataFrame, suite: Suite | str, metric: str | None = None):
     """Pooled successes/episodes per group with Wilson 95% intervals, for the terminal."""
+    from rich.markup import escape
     from rich.table import Table
 
     suite = Suite.parse(suite)
@@ -432,7 +435,7 @@ def intervals_table(episodes: pd.DataFrame, suite: Suite | str, metric: str | No
         table.add_column(name, justify="left" if name in ("run", "metric", "group") else "right")
     for m in wanted:
         for _, r in metrics.pooled_rates(part, m).iterrows():
-            table.add_row(str(r["run"]), m, _AGGREGATE_NAMES[r["aggregate"]],
+            table.add_row(escape(str(r["run"])), m, _AGGREGATE_NAMES[r["aggregate"]],
                           f"{r['successes']}/{r['episodes']}", f"{100 * r['rate']:.1f}",
                           f"[{100 * r['low']:.1f}, {100 * r['high']:.1f}]")
     return table

@@ -216,6 +216,17 @@ def test_cli_prints_tables_latex_csv_and_comparison(tmp_path):
     assert {"paper_index", "code_id", "acsr"} <= set(header)
 
 
+
+def test_cli_tells_two_runs_of_one_policy_apart_by_directory(tmp_path):
+    runs = [metrics.write_run(tmp_path / name, metrics.synthetic_run(
+        Suite.MOD, rate, episodes_per_task=2, policy="graphpoint"))
+        for name, rate in (("ckpt-6k", 0.5), ("ckpt-12k", 0.9))]
+    shown = CliRunner().invoke(_app(), ["table", *map(str, runs), "--compare"],
+                               env={"COLUMNS": "200"})
+    assert shown.exit_code == 0, shown.output
+    # the directory suffix is data, not Rich markup: it must survive into every table
+    assert shown.output.count("[ckpt-6k]") >= 3 and shown.output.count("[ckpt-12k]") >= 3
+
 def test_cli_reports_a_bad_record_with_its_line(tmp_path):
     task = get_task(Suite.MOD, PaperIndex(Suite.MOD, 0))
     bad = dict(metrics.synthetic_episode(task, 0), code_id=0)
