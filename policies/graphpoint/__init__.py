@@ -1,7 +1,7 @@
 """GraphPoint: semantic entity graphs and point trajectories (the paper's method).
 
 ``make_policy(checkpoint)`` loads a trained policy; ``make_policy()`` loads the checkpoint that
-ships with CoMani (:data:`SHIPPED_CHECKPOINT`, trained on CoMani-Mod with the ``small`` config);
+ships with CoMani (:data:`SHIPPED_CHECKPOINT`, ``small`` config, CoMani-Mod + CoMani-Act data);
 ``make_policy(config="small")`` builds an untrained one (latency benchmarks, smoke tests).
 Training lives in :mod:`policies.graphpoint.training`.
 """
@@ -19,9 +19,10 @@ from policies.graphpoint.configuration_graphpoint import (
 )
 from policies.graphpoint.modeling_graphpoint import GraphPointModel, GraphPointPolicy
 
-#: Trained by ``comani train --policy graphpoint --config small`` on a generated CoMani-Mod
-#: dataset, exported with ``comani export-checkpoint`` (docs/graphpoint.md has the commands).
-SHIPPED_CHECKPOINT = Path(__file__).parent / "checkpoints" / "graphpoint-small-mod.pt"
+#: Trained by ``comani train --policy graphpoint --config small`` on generated CoMani-Mod data,
+#: then continued (``--init-from``) on CoMani-Mod + CoMani-Act data, exported with
+#: ``comani export-checkpoint`` (docs/graphpoint.md has the commands).
+SHIPPED_CHECKPOINT = Path(__file__).parent / "checkpoints" / "graphpoint-small-mod-act.pt"
 
 __all__ = ["CONFIGS", "SHIPPED_CHECKPOINT", "VARIANTS", "GraphPointConfig", "GraphPointModel",
            "GraphPointPolicy", "get_config", "load_model", "make_policy"]
