@@ -640,6 +640,8 @@ class GraphPointPolicy:
         #: input shape; same outputs up to float rounding, far less per-operation overhead.
         self.freeze = freeze
         self._frozen: dict[tuple[Any, ...], torch.jit.ScriptModule] = {}
+        self._encode_graph = _EncodeGraph(self._encoder)
+        self._integrate_graph = _IntegrateGraph(model)
         cfg = model.config
         self.observation_keys = frozenset({"actor_points", "patient_points", "target_points",
                                            "cam_extrinsics"})
@@ -675,38 +677,28 @@ class GraphPointPolicy:
 
     def _encode(self, geo: Mapping[str, torch.Tensor], has_target: torch.Tensor
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        assert self._lang is not None
-        dtype = self._encoder.frame_embed.dtype
-        if dtype == self._lang.dtype:
-            return self._encoder.encode(geo, self._lang, has_target)
-        cast = {k: v.to(dtype) if v.is_floating_point() else v for k, v in geo.items()}
-        memory, memory_ok, cls = self._encoder.encode(cast, self._lang.to(dtype), has_target)
-        return memory.to(self._lang.dtype), memory_ok, cls.to(self._lang.dtype)
-
-    def _encode_frozen(self, geo: Mapping[str, torch.Tensor], has_target: torch.Tensor
-                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Memory, its mask and the CLS tokens, in the encoder's precision, returned in float32."""
         assert self._lang is not None
         dtype = self._encoder.frame_embed.dtype
         args = (*(geo[k].to(dtype) for k in ("actor", "patient", "target")),
                 self._lang.to(dtype), has_target)
-        memory, memory_ok, cls = self._frozen_graph(_EncodeGraph(self._encoder), args)(*args)
+        memory, memory_ok, cls = self._run(self._encode_graph, args)
         return memory.to(self._lang.dtype), memory_ok, cls.to(self._lang.dtype)
-
-    def _frozen_graph(self, module: nn.Module, args: tuple[torch.Tensor, ...]
-                      ) -> torch.jit.ScriptModule:
-        key = (type(module).__name__, *(tuple(a.shape) for a in args))
-        if key not in self._frozen:
-            self._frozen[key] = freeze_graph(module, args)
-        return self._frozen[key]
 
     def _sample(self, history: torch.Tensor, memory: torch.Tensor, memory_ok: torch.Tensor
                 ) -> torch.Tensor:
         assert self._lang is not None
+        z = self.model.noise(history.shape[0], self._generator).to(history.device)
+        return self._run(self._integrate_graph, (z, history, memory, memory_ok, self._lang))
+
+    def _run(self, graph: nn.Module, args: tuple[torch.Tensor, ...]) -> Any:
+        """``graph(*args)``: eagerly, or through its frozen trace for these input shapes."""
         if not self.freeze:
-            return self.model.sample(history, memory, memory_ok, self._lang, self._generator)
-        args = (self.model.noise(1, self._generator).to(history.device), history, memory,
-                memory_ok, self._lang)
-        return self._frozen_graph(_IntegrateGraph(self.model), args)(*args)
+            return graph(*args)
+        key = (type(graph).__name__, *(tuple(a.shape) for a in args))
+        if key not in self._frozen:
+            self._frozen[key] = freeze_graph(graph, args)
+        return self._frozen[key](*args)
 
     @torch.inference_mode()
     def infer(self, obs: Mapping[str, Any]) -> dict[str, Any]:
@@ -723,8 +715,7 @@ class GraphPointPolicy:
         has_target = torch.tensor([self._task["has_target"][0]], device=self.device)
         geo = model.geometry(self._window())
         normed = model.normalize_points(geo)
-        encode = self._encode_frozen if self.freeze else self._encode
-        memory, memory_ok, cls = encode(normed, has_target)
+        memory, memory_ok, cls = self._encode(normed, has_target)
         patient = model.patient_summary(cls)
         if self._start_reference is None:  # first call after reset = the subtask's first frame
             self._start_reference = patient
