@@ -250,7 +250,7 @@ def test_init_from_warm_starts_new_data_and_refuses_another_model(tmp_path: Path
     assert state["step"] == 10 and state["init_from"]["step"] == 60  # own steps, lineage kept
     assert json.loads((tmp_path / "b" / "run.json").read_text())["init_from"]["dataset_hash"] \
         == "abc"
-    with pytest.raises(CheckpointMismatchError, match=r"config\.width"):
+    with pytest.raises(CheckpointMismatchError, match=r"(?s)config\.width.*without --init-from"):
         train_loop(Regression(), Pairs(), cfg, tmp_path / "c", policy="toy",
                    config={"width": 8}, dataset_hash="abc", init_from=first)
 

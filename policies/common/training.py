@@ -119,9 +119,13 @@ def load_checkpoint(path: str | Path, policy: str | None = None) -> dict[str, An
     return state
 
 
+RESUME_FIX = ("fix: train into a new --out directory, pass --no-resume to start over, or use "
+              "the code/config/data the checkpoint was made with")
+
+
 def check_compatible(state: Mapping[str, Any], *, policy: str, version: str,
                      config: Mapping[str, Any], train_config: Mapping[str, Any] | None = None,
-                     dataset_hash: str | None = None) -> None:
+                     dataset_hash: str | None = None, fix: str = RESUME_FIX) -> None:
     """Raise :class:`CheckpointMismatchError` listing every way ``state`` differs."""
     problems = []
     if state["policy"] != policy:
@@ -142,9 +146,7 @@ def check_compatible(state: Mapping[str, Any], *, policy: str, version: str,
     if problems:
         raise CheckpointMismatchError(
             f"checkpoint {state.get('path', '?')} does not match this run:\n  - "
-            + "\n  - ".join(problems)
-            + "\nfix: train into a new --out directory, pass --no-resume to start over, or use "
-              "the code/config/data the checkpoint was made with")
+            + "\n  - ".join(problems) + "\n" + fix)
 
 
 def _lr_factor(step: int, cfg: TrainConfig) -> float:
@@ -244,7 +246,9 @@ def train_loop(
         torch.manual_seed(cfg.seed)
         lineage = None
         if init_from is not None:
-            check_compatible(init_from, policy=policy, version=version, config=config)
+            check_compatible(init_from, policy=policy, version=version, config=config,
+                             fix="fix: pass the --config and --variant the --init-from "
+                                 "checkpoint was trained with, or train without --init-from")
             model.load_state_dict(init_from["model"])  # copy_ casts exported float16 weights
             lineage = {"path": init_from.get("exported_from") or init_from.get("path"),
                        "step": init_from.get("step"),
