@@ -87,3 +87,19 @@ def test_bench_graphpoint_sizes_honours_threads_and_encoder_precision(capsys, tm
     rows = json.loads(path.read_text())["results"]
     assert [(r["encoder_precision"], r["threads"]) for r in rows] == [("float32", 2),
                                                                       ("bfloat16", 2)]
+
+
+def test_train_with_an_incompatible_init_checkpoint_is_one_clear_error(capsys, tmp_path):
+    from comani.tasks import suite_tasks
+    from policies.common.dataset import write_synthetic_dataset
+
+    data = write_synthetic_dataset(tmp_path / "d.hdf5", suite_tasks("act")[:1],
+                                   demos_per_task=2, length=24)
+    code, _, err = run(capsys, "train", "--policy", "graphpoint", "--data", str(data),
+                         "--config", "tiny", "--steps", "2", "--out", str(tmp_path / "a"))
+    assert code == 0, err
+    code, _, err = run(capsys, "train", "--policy", "graphpoint", "--data", str(data),
+                         "--config", "tiny", "--variant", "no_rpc", "--steps", "2",
+                         "--init-from", str(tmp_path / "a"), "--out", str(tmp_path / "b"))
+    assert code == 2 and "Traceback" not in err
+    assert "config.rpc_prob" in err and "--init-from checkpoint was trained with" in err

@@ -36,8 +36,9 @@ RESUMABLE_CHANGES = frozenset({"steps", "save_every", "log_every", "num_workers"
                                "threads", "keep_last"})
 
 
-class CheckpointMismatchError(RuntimeError):
-    """A checkpoint does not belong to this code, config or dataset."""
+class CheckpointMismatchError(ValueError):
+    """A checkpoint does not belong to this code, config or dataset (a bad argument, so the CLI
+    prints it as one error, not a traceback)."""
 
 
 class TrainableModel(Protocol):
