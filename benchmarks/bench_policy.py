@@ -163,11 +163,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     args.threads = set_inference_threads(args.threads)
     load_before = os.getloadavg()
-    names = [name.strip() for name in args.configs.split(",") if name.strip()]
-    precisions = [p.strip() for p in args.encoder_precision.split(",") if p.strip()]
+    def items(text: str) -> list[str]:
+        return [item.strip() for item in text.split(",") if item.strip()]
+
+    names, precisions = items(args.configs), items(args.encoder_precision)
     choices = {"yes": True, "no": False}
     try:
-        freezes = [choices[f.strip()] for f in args.freeze.split(",") if f.strip()]
+        freezes = [choices[item] for item in items(args.freeze)]
     except KeyError as bad:
         parser.error(f"--freeze {bad}: give yes, no or yes,no")
     rows = [time_config(name, args.calls, args.warmup, precision, args.threads, freeze)
