@@ -36,7 +36,7 @@ for _path in (REPO, REPO / "benchmarks"):  # run as a script from anywhere; benc
     if str(_path) not in sys.path:
         sys.path.insert(0, str(_path))
 
-from comani import __version__  # noqa: E402
+from comani import __version__, source_revision  # noqa: E402
 from comani.protocol import PROPRIO_KEYS  # noqa: E402
 from comani.tasks import parse_task_list  # noqa: E402
 
@@ -180,6 +180,7 @@ def run_bench(suite: str = "mod", policy: str = "scripted", checkpoint: str | No
     return {
         "benchmark": "bench_eval",
         "comani_version": __version__,
+        "source_revision": source_revision(),
         "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "machine": {"cpus": os.cpu_count(), "load_average_1min": os.getloadavg()[0],
                     "platform": platform.platform(),

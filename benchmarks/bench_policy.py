@@ -158,7 +158,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     import torch
 
-    from comani import __version__
+    from comani import __version__, source_revision
     from policies.common.runtime import set_inference_threads
 
     args.threads = set_inference_threads(args.threads)
@@ -175,7 +175,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     rows = [time_config(name, args.calls, args.warmup, precision, args.threads, freeze)
             for name in names for precision in precisions for freeze in freezes]
     training = [time_training(name, args.train_steps) for name in names if args.train_steps]
-    report = {"benchmark": "bench_policy", "comani": __version__, "torch": torch.__version__,
+    report = {"benchmark": "bench_policy", "comani": __version__,
+              "source_revision": source_revision(), "torch": torch.__version__,
               "threads": args.threads, "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
               "cpu_count": os.cpu_count(),
               "machine": platform.processor() or platform.machine(),

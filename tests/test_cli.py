@@ -1,6 +1,8 @@
 """The CLI as a user meets it: JSON schema of `comani tasks`, one-line errors, --version."""
 
 import json
+import subprocess
+from pathlib import Path
 
 import pytest
 
@@ -69,8 +71,14 @@ def test_bench_graphpoint_sizes_times_the_policy_alone(capsys, tmp_path):
     assert code == 0, out
     assert "per 10-action chunk" in out
     (path,) = tmp_path.glob("bench_policy-*.json")
-    (row,) = json.loads(path.read_text())["results"]
+    report = json.loads(path.read_text())
+    (row,) = report["results"]
     assert row["config"] == "tiny" and row["median_ms"] > 0
+    repo = Path(__file__).resolve().parent.parent
+    if (repo / ".git").exists():  # the record names the code it measured
+        head = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], check=True,
+                              capture_output=True, text=True).stdout.strip()
+        assert report["source_revision"] in (head, f"{head}-dirty")
 
 
 def test_bench_graphpoint_sizes_honours_threads_and_encoder_precision(capsys, tmp_path):

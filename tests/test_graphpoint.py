@@ -25,6 +25,7 @@ from policies.graphpoint.modeling_graphpoint import (
     ACTOR,
     PATIENT,
     TARGET,
+    EncoderBlock,
     GraphPointModel,
     decoder_attention_mask,
     global_attention_mask,
@@ -110,6 +111,24 @@ def test_decoder_history_sees_only_history() -> None:
     assert not mask[:4, 4:].any() and mask[:4, :4].all() and mask[4:].all()
 
 
+def test_encoder_block_rows_match_slicing_the_full_output() -> None:
+    """The encoder's last layers compute only the tokens that leave it; that must equal
+    running the whole block and keeping those rows (per-row and per-batch masks alike)."""
+    torch.manual_seed(0)
+    block = EncoderBlock(16, 2, 8, 2).eval()
+    for p in block.parameters():  # the AdaLN projections start at zero: make them count
+        torch.nn.init.normal_(p, std=0.3)
+    x, cond = torch.randn(2, 18, 16), torch.randn(2, 8)
+    mask = mask_missing_target(global_attention_mask(3, 3, 2, "chain"), 3, 2,
+                               torch.tensor([True, False]))
+    rows = torch.tensor([4, 5, 10, 11, 16, 17])
+    with torch.no_grad():
+        torch.testing.assert_close(block(x, cond, mask, rows=rows), block(x, cond, mask)[:, rows])
+        key_mask = torch.rand(2, 1, 1, 18) > 0.3
+        torch.testing.assert_close(block(x, cond, key_mask, rows=slice(0, 2)),
+                                   block(x, cond, key_mask)[:, :2])
+
+
 # -- geometry ------------------------------------------------------------------------------
 
 def test_points_are_relative_to_the_current_tcp(data: Path) -> None:
@@ -168,7 +187,7 @@ def test_flow_sampling_shapes_and_seeded_determinism(data: Path) -> None:
         geo = model.normalize_points(model.geometry(batch["obs"]))
         lang = model.language_condition(batch["task"])
         has_target = batch["task"]["has_target"].bool()
-        memory, ok, _ = model.encode(geo, lang, has_target)
+        memory, ok = model.encode(geo, lang, has_target)
 
     def draw(seed: int) -> torch.Tensor:
         return model.sample(geo["actor"].flatten(2), memory, ok, lang,
@@ -291,8 +310,8 @@ def test_bfloat16_encoder_keeps_the_memory_close_and_the_weights_untouched(data:
         assert actions.shape == (10, 7) and np.isfinite(actions).all()
     geo = model.normalize_points(model.geometry(exact._window()))
     has_target = torch.tensor([True])
-    memory, ok, _ = exact._encode(geo, has_target)
-    memory_bf16, ok_bf16, _ = fast._encode(geo, has_target)
+    memory, ok = exact._encode(geo, has_target)
+    memory_bf16, ok_bf16 = fast._encode(geo, has_target)
     assert memory_bf16.dtype == torch.float32 and torch.equal(ok, ok_bf16)
     error = (memory_bf16 - memory).norm() / memory.norm()
     assert 0 < error < 0.05  # rounded (so it did run in bf16), but close

@@ -221,7 +221,13 @@ class AdaRMSNorm(nn.Module):
 
 
 class EncoderBlock(nn.Module):
-    """Pre-norm self-attention + feed-forward, both AdaLN-conditioned (Local and Global)."""
+    """Pre-norm self-attention + feed-forward, both AdaLN-conditioned (Local and Global).
+
+    ``rows`` keeps only those tokens' outputs: every token is still a key, but only the kept
+    ones are queries and go through the feed-forward. The encoder's last Local and Global
+    layers use it, because only the current-frame CLS tokens leave the encoder (the same
+    result as slicing the full output, for a fraction of the work).
+    """
 
     def __init__(self, dim: int, heads: int, cond_dim: int, ff_mult: int) -> None:
         super().__init__()
@@ -230,9 +236,15 @@ class EncoderBlock(nn.Module):
         self.norm_ff = AdaLN(dim, cond_dim)
         self.ff = feed_forward(dim, ff_mult)
 
-    def forward(self, x: torch.Tensor, cond: torch.Tensor,
-                mask: torch.Tensor | None = None) -> torch.Tensor:
-        x = x + self.attn(self.norm_attn(x, cond), mask=mask)
+    def forward(self, x: torch.Tensor, cond: torch.Tensor, mask: torch.Tensor | None = None,
+                rows: slice | torch.Tensor | None = None) -> torch.Tensor:
+        h = self.norm_attn(x, cond)
+        if rows is None:
+            x = x + self.attn(h, mask=mask)
+        else:
+            if mask is not None and mask.shape[-2] > 1:
+                mask = mask[..., rows, :]
+            x = x[:, rows] + self.attn(h[:, rows], context=h, mask=mask)
         return x + self.ff(self.norm_ff(x, cond))
 
 
@@ -410,9 +422,9 @@ class GraphPointModel(nn.Module):
     # -- encoder ---------------------------------------------------------------------------
 
     def encode(self, geo: Mapping[str, torch.Tensor], lang: torch.Tensor,
-               has_target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Returns memory (B, R*n_cls, d), its key mask (B, 1, 1, R*n_cls) and all CLS tokens
-        (B, R, T, n_cls, d)."""
+               has_target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Returns the memory, i.e. the current-frame CLS tokens (B, R*n_cls, d) ordered
+        [role][cls], and its key mask (B, 1, 1, R*n_cls)."""
         cfg = self.config
         actor, patient, target = geo["actor"], geo["patient"], geo["target"]
         b, t = actor.shape[:2]
@@ -436,28 +448,44 @@ class GraphPointModel(nn.Module):
         gmask = self.global_mask
         if not cfg.merged_entities:
             gmask = mask_missing_target(gmask, t, c, has_target)
-        for local, glob in zip(self.local_blocks, self.global_blocks, strict=True):
+        # The last pair only has to produce the current-frame CLS tokens (the memory).
+        current = (torch.arange(len(roles), device=actor.device)[:, None] * t * c
+                   + (t - 1) * c + torch.arange(c, device=actor.device)).flatten()
+        pairs = len(self.local_blocks)
+        for i, (local, glob) in enumerate(zip(self.local_blocks, self.global_blocks,
+                                              strict=True)):
+            last = i == pairs - 1
             new_cls = []
             for r, (role, group) in enumerate(zip(roles, groups, strict=True)):
                 seq = torch.cat([cls[:, r], group], dim=2).view(b * t, -1, d)
                 cond = role_e[role].expand(b * t, d)
-                seq = local(seq, cond, mask=local_masks[r]).view(b, t, -1, d)
+                seq = local(seq, cond, mask=local_masks[r],
+                            rows=slice(0, c) if last else None).view(b, t, -1, d)
                 new_cls.append(seq[:, :, :c])
-                groups[r] = seq[:, :, c:]
+                groups[r] = seq[:, :, c:]  # (empty after the last Local layer)
             tokens = torch.stack(new_cls, dim=1).reshape(b, -1, d)
-            cls = glob(tokens, lang, mask=gmask).view(b, len(roles), t, c, d)
-        memory = cls[:, :, -1].reshape(b, -1, d)
+            if last:
+                memory = glob(tokens, lang, mask=gmask, rows=current)
+            else:
+                cls = glob(tokens, lang, mask=gmask).view(b, len(roles), t, c, d)
         memory_ok = torch.ones(b, len(roles), c, dtype=torch.bool, device=actor.device)
         if not cfg.merged_entities:
             memory_ok[:, TARGET] = has_target.view(b, 1)
-        return memory, memory_ok.view(b, 1, 1, -1), cls
+        return memory, memory_ok.view(b, 1, 1, -1)
 
-    def patient_summary(self, cls: torch.Tensor) -> torch.Tensor:
-        """(B, d) current-frame patient summary (the merged entity in that variant)."""
-        return cls[:, 0 if self.config.merged_entities else PATIENT, -1].mean(1)
+    def role_summary(self, memory: torch.Tensor, role: int) -> torch.Tensor:
+        """(B, d) mean of one role's current-frame CLS tokens in ``memory`` (B, R*n_cls, d)."""
+        b, _, d = memory.shape
+        roles = memory.view(b, self.n_roles, self.config.n_cls, d)
+        return roles[:, 0 if self.config.merged_entities else role].mean(1)
 
-    def target_summary(self, cls: torch.Tensor) -> torch.Tensor:
-        return cls[:, 0 if self.config.merged_entities else TARGET, -1].mean(1)
+    def patient_summary(self, memory: torch.Tensor) -> torch.Tensor:
+        """C_P: the current-frame patient summary (the merged entity in that variant)."""
+        return self.role_summary(memory, PATIENT)
+
+    def target_summary(self, memory: torch.Tensor) -> torch.Tensor:
+        """C_T: the current-frame target summary (the merged entity in that variant)."""
+        return self.role_summary(memory, TARGET)
 
     def progress(self, patient: torch.Tensor, target: torch.Tensor,
                  lang: torch.Tensor) -> torch.Tensor:
@@ -541,7 +569,7 @@ class GraphPointModel(nn.Module):
                 geo["patient"], geo["target"], geo["frame_tcp"], flags[0], flags[1] & has_target,
                 cfg.rpc_nearest)
         normed = self.normalize_points(geo)
-        memory, memory_ok, cls = self.encode(normed, lang, has_target)
+        memory, memory_ok = self.encode(normed, lang, has_target)
         target = geo["target_traj"]
         if "target" in self.normalizer:
             target = self.normalizer.normalize("target", target)
@@ -551,13 +579,13 @@ class GraphPointModel(nn.Module):
         history = normed["actor"].flatten(2)
         flow_loss = F.mse_loss(self.velocity(z, tau, history, memory, memory_ok, lang),
                                noise - target)
-        reference = self.target_summary(cls)
+        reference = self.target_summary(memory)
         if (~has_target).any() and "start" in batch:
             rows = (~has_target).nonzero().squeeze(1)
             start = {k: v[rows] for k, v in batch["start"].items()}
             reference = reference.index_copy(
                 0, rows, self.start_reference(start, lang[rows], has_target[rows]))
-        logits = self.progress(self.patient_summary(cls), reference, lang)
+        logits = self.progress(self.patient_summary(memory), reference, lang)
         progress_loss = F.binary_cross_entropy_with_logits(logits, batch["progress"].float())
         loss = flow_loss + cfg.progress_weight * progress_loss
         return loss, {"flow_loss": flow_loss.item(), "progress_loss": progress_loss.item()}
@@ -569,8 +597,8 @@ class GraphPointModel(nn.Module):
         window = {k: v[:, None].expand(-1, self.config.n_obs, *v.shape[1:])
                   for k, v in start.items()}
         normed = self.normalize_points(self.geometry(window))
-        _, _, cls = self.encode(normed, lang, has_target)
-        return self.patient_summary(cls)
+        memory, _ = self.encode(normed, lang, has_target)
+        return self.patient_summary(memory)
 
 
 # ------------------------------------------------------------------------------------------
@@ -585,8 +613,7 @@ class _EncodeGraph(nn.Module):
         self.model = model
 
     def forward(self, actor: torch.Tensor, patient: torch.Tensor, target: torch.Tensor,
-                lang: torch.Tensor, has_target: torch.Tensor
-                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                lang: torch.Tensor, has_target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return self.model.encode({"actor": actor, "patient": patient, "target": target}, lang,
                                  has_target)
 
@@ -676,14 +703,14 @@ class GraphPointPolicy:
                 for k in frames[0]}
 
     def _encode(self, geo: Mapping[str, torch.Tensor], has_target: torch.Tensor
-                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Memory, its mask and the CLS tokens, in the encoder's precision, returned in float32."""
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Memory and its mask, computed in the encoder's precision, returned in float32."""
         assert self._lang is not None
         dtype = self._encoder.frame_embed.dtype
         args = (*(geo[k].to(dtype) for k in ("actor", "patient", "target")),
                 self._lang.to(dtype), has_target)
-        memory, memory_ok, cls = self._run(self._encode_graph, args)
-        return memory.to(self._lang.dtype), memory_ok, cls.to(self._lang.dtype)
+        memory, memory_ok = self._run(self._encode_graph, args)
+        return memory.to(self._lang.dtype), memory_ok
 
     def _sample(self, history: torch.Tensor, memory: torch.Tensor, memory_ok: torch.Tensor
                 ) -> torch.Tensor:
@@ -715,11 +742,11 @@ class GraphPointPolicy:
         has_target = torch.tensor([self._task["has_target"][0]], device=self.device)
         geo = model.geometry(self._window())
         normed = model.normalize_points(geo)
-        memory, memory_ok, cls = self._encode(normed, has_target)
-        patient = model.patient_summary(cls)
+        memory, memory_ok = self._encode(normed, has_target)
+        patient = model.patient_summary(memory)
         if self._start_reference is None:  # first call after reset = the subtask's first frame
             self._start_reference = patient
-        reference = model.target_summary(cls) if has_target[0] else self._start_reference
+        reference = model.target_summary(memory) if has_target[0] else self._start_reference
         progress = torch.sigmoid(model.progress(patient, reference, self._lang))
         z = self._sample(normed["actor"].flatten(2), memory, memory_ok)
         if "target" in model.normalizer:
