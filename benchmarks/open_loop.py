@@ -10,7 +10,9 @@ the window's current step ``t`` with the demonstrated commands ``actions[t .. t+
   step and overall;
 * **hold**: the same for a policy that keeps the TCP where it is (``eef_pos[t]``), the score of
   doing nothing;
-* **gripper sign agreement**: the fraction of steps whose open/close command matches.
+* **gripper sign agreement**: the fraction of steps whose open/close command matches;
+* **progress** (policies that return one): mean absolute error against the dataset's progress
+  label, and how often it exceeds the SS threshold 0.9 where the label is still below 0.8.
 
 No simulator is involved, so it runs anywhere the dataset is. Results go to
 ``benchmarks/results/open_loop-<policy>-<time>.json``.
@@ -45,7 +47,7 @@ def open_loop(policy: Any, data: str | Path, windows: int = 64, history: int = 1
                             obs_stride=stride)
     rng = np.random.default_rng(seed)
     picks = rng.choice(len(dataset), size=min(windows, len(dataset)), replace=False)
-    errors, holds, gripper_ok = [], [], []
+    errors, holds, gripper_ok, progress = [], [], [], []
     for item in picks:
         sample = dataset[int(item)]
         demo, t = (int(v) for v in sample["index"])
@@ -63,11 +65,19 @@ def open_loop(policy: Any, data: str | Path, windows: int = 64, history: int = 1
         errors.append(np.linalg.norm(predicted[:, :3] - demonstrated[:, :3], axis=-1))
         holds.append(np.linalg.norm(sample["obs"]["eef_pos"][-1] - demonstrated[:, :3], axis=-1))
         gripper_ok.append(np.sign(predicted[:, 6]) == np.sign(demonstrated[:, 6]))
+        if "progress" in out and "progress" in sample:
+            progress.append((float(sample["progress"]), float(out["progress"])))
     per_step = np.mean(errors, axis=0)
-    return {"windows": len(picks), "position_error_m": float(np.mean(errors)),
-            "position_error_per_step_m": [round(float(e), 4) for e in per_step],
-            "hold_error_m": float(np.mean(holds)),
-            "gripper_sign_agreement": float(np.mean(gripper_ok))}
+    result = {"windows": len(picks), "position_error_m": float(np.mean(errors)),
+              "position_error_per_step_m": [round(float(e), 4) for e in per_step],
+              "hold_error_m": float(np.mean(holds)),
+              "gripper_sign_agreement": float(np.mean(gripper_ok))}
+    if progress:  # a policy with a progress head, on a dataset with progress labels
+        label, predicted_progress = np.asarray(progress).T
+        result["progress_mae"] = float(np.mean(np.abs(predicted_progress - label)))
+        result["progress_above_0.9_while_label_below_0.8"] = float(
+            np.mean(predicted_progress[label < 0.8] > 0.9)) if (label < 0.8).any() else None
+    return result
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -104,6 +114,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{args.policy}: chunk position error {100 * result['position_error_m']:.1f} cm "
           f"(hold the TCP: {100 * result['hold_error_m']:.1f} cm), gripper sign agreement "
           f"{100 * result['gripper_sign_agreement']:.0f}% over {result['windows']} windows")
+    if "progress_mae" in result:
+        print(f"progress head: mean absolute error {result['progress_mae']:.3f} against the "
+              "dataset's progress labels")
     print(f"wrote {path}")
     return 0
 

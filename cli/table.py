@@ -105,6 +105,9 @@ def _print_terminal(console, result_tables, episodes, metric: str | None) -> Non
             console.print(f"[dim]{note}[/dim]")
         if episodes is not None and (episodes["suite"] == result.suite.value).any():
             console.print(tables.intervals_table(episodes, result.suite, metric))
+            switches = tables.switch_table(episodes) if result.suite.value == "seq" else None
+            if switches is not None:
+                console.print(switches)
 
 
 def _print_comparisons(console, episodes, metric: str | None) -> None:

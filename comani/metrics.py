@@ -131,6 +131,39 @@ def _bool(value: Any, key: str, where: str) -> bool:
     return value
 
 
+#: How a subtask ended, for :func:`switch_audit`, with what each label means. SS is judged by
+#: the three progress outcomes: only "early, acting" is a switch that cut real work short.
+SWITCH_OUTCOMES: dict[str, str] = {
+    "on time": "progress switch after the subtask's goal held",
+    "early, acting": "progress switch before the goal held, the action check already passed "
+                     "(e.g. the patient lifted and carried for a put)",
+    "early, stalled": "progress switch before the goal held, the action check not passed "
+                      "either (for a put: the patient never lifted and carried)",
+    "goal (ES)": "environment switch: the goal held",
+    "budget": "the subtask's step budget ran out",
+    "error": "the policy or the simulator raised",
+}
+
+
+def classify_switches(result: Mapping[str, Any]) -> list[str]:
+    """One :data:`SWITCH_OUTCOMES` label per recorded switch event of an episode result."""
+    subtasks = result.get("subtasks") or []
+    on_time, acting, stalled, goal, budget, error = SWITCH_OUTCOMES
+    labels = []
+    for event in result.get("switch_events") or []:
+        cause, index = event.get("cause"), event.get("subtask")
+        sub = subtasks[index] if isinstance(index, int) and index < len(subtasks) else {}
+        if cause == "progress":
+            done = sub.get("completed_step")
+            if done is not None and done <= event.get("step", done):
+                labels.append(on_time)
+            else:
+                labels.append(acting if (sub.get("action") or {}).get("ok") else stalled)
+        else:
+            labels.append({"goal": goal, "budget": budget}.get(cause, error))
+    return labels
+
+
 def parse_record(raw: Any, where: str) -> dict[str, Any]:
     """Validate one episode record and flatten it into a table row (extra keys are ignored)."""
     _need(raw, REQUIRED_KEYS, "the record", where)
@@ -185,6 +218,7 @@ def parse_record(raw: Any, where: str) -> dict[str, Any]:
         "recorded_prefix": recorded_prefix if isinstance(recorded_prefix, int) else None,
         "final_goals": all(goals),
         "error": result.get("error"),
+        "switches": classify_switches(result),
         "steps": result.get("steps"),
         "wall_time": result.get("wall_time"),
         "source": where,
@@ -417,6 +451,18 @@ def pooled_rates(episodes: pd.DataFrame, metric: str = "sr") -> pd.DataFrame:
                              "successes": k, "episodes": n, "rate": k / n,
                              "low": low, "high": high})
     return pd.DataFrame(rows)
+
+
+def switch_audit(episodes: pd.DataFrame) -> pd.DataFrame:
+    """Per run: how many subtasks ended each way (:data:`SWITCH_OUTCOMES`), for the sequence
+    episodes - answers whether self-switching lost episodes by advancing too early."""
+    part = episodes[episodes["suite"] == Suite.SEQ.value]
+    rows = []
+    for run, group in part.groupby("run", sort=False):
+        labels = [label for labels in group["switches"] for label in labels]
+        counts = {outcome: labels.count(outcome) for outcome in SWITCH_OUTCOMES}
+        rows.append({"run": run, "episodes": len(group), **counts})
+    return pd.DataFrame(rows, columns=["run", "episodes", *SWITCH_OUTCOMES])
 
 
 # --------------------------------------------------------------------------------------------

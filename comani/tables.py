@@ -439,3 +439,27 @@ def intervals_table(episodes: pd.DataFrame, suite: Suite | str, metric: str | No
                           f"{r['successes']}/{r['episodes']}", f"{100 * r['rate']:.1f}",
                           f"[{100 * r['low']:.1f}, {100 * r['high']:.1f}]")
     return table
+
+
+def switch_table(episodes: pd.DataFrame):
+    """How each sequence run's subtasks ended (:func:`comani.metrics.switch_audit`), or None
+    when there are no sequence episodes. Only the outcomes that occurred get a column, and the
+    caption says what each means."""
+    from rich.markup import escape
+    from rich.table import Table
+
+    audit = metrics.switch_audit(episodes)
+    if audit.empty:
+        return None
+    outcomes = [o for o in metrics.SWITCH_OUTCOMES if audit[o].sum()]
+    legend = "; ".join(f"{o}: {metrics.SWITCH_OUTCOMES[o]}" for o in outcomes)
+    table = Table(title=f"{Suite.SEQ.title}: how subtasks ended (switch events)",
+                  title_justify="left", caption=legend, caption_justify="left")
+    table.add_column("run", no_wrap=True)
+    table.add_column("episodes", justify="right")
+    for outcome in outcomes:
+        table.add_column(outcome, justify="right")
+    for _, row in audit.iterrows():
+        table.add_row(escape(str(row["run"])), str(row["episodes"]),
+                      *(str(row[o]) for o in outcomes))
+    return table

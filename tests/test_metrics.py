@@ -337,3 +337,30 @@ def test_reference_sr3_definitions_differ_only_for_graphpoint():
     assert got[("es", "sr_3_ordered_prefix")] == pytest.approx(100 * 63 / 120, abs=0.05)
     assert got[("ss", "sr_3_final_goals")] == pytest.approx(100 * 46 / 120, abs=0.05)
     assert got[("ss", "sr_3_ordered_prefix")] == pytest.approx(100 * 53 / 120, abs=0.05)
+
+
+# --------------------------------------------------------------------------------------------
+# Switch audit (did self-switching advance too early?)
+# --------------------------------------------------------------------------------------------
+
+
+def test_switch_audit_separates_on_time_early_and_stalled_progress_switches(tmp_path):
+    ss = metrics.synthetic_episode(SEQ_0, 0, switch="ss", completed_steps=[90, None, None])
+    subtasks = ss["result"]["subtasks"]
+    subtasks[1]["action"] = {"ok": True}  # lifted and carried, goal not reached yet
+    subtasks[2]["action"] = {"ok": False}  # never picked up
+    ss["result"]["switch_events"] = [
+        {"step": 100, "subtask": 0, "cause": "progress"},
+        {"step": 200, "subtask": 1, "cause": "progress"},
+        {"step": 300, "subtask": 2, "cause": "progress"},
+    ]
+    es = metrics.synthetic_episode(SEQ_0, 0, completed_steps=[100, None, None])
+    es["result"]["switch_events"] = [{"step": 100, "subtask": 0, "cause": "goal"},
+                                     {"step": 400, "subtask": 1, "cause": "budget"}]
+    mod = metrics.synthetic_episode(suite_tasks(Suite.MOD)[0], 0)
+    episodes = pd.concat([_load(tmp_path, [ss], "ss"), _load(tmp_path, [es, mod], "es")])
+    audit = metrics.switch_audit(episodes).set_index("run")
+    assert audit.loc["synthetic SS", ["on time", "early, acting", "early, stalled"]].tolist() \
+        == [1, 1, 1]
+    assert audit.loc["synthetic ES", ["goal (ES)", "budget", "on time"]].tolist() == [1, 1, 0]
+    assert audit.loc["synthetic ES", "episodes"] == 1  # the Mod episode is not a sequence

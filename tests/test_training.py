@@ -287,3 +287,19 @@ def test_open_loop_scores_a_hold_policy_as_holding(act_file: Path) -> None:
     assert result["position_error_m"] == pytest.approx(result["hold_error_m"])
     assert 1 <= len(policy.calls) <= 3  # the last window's history, padding not fed twice
     assert 0.0 <= result["gripper_sign_agreement"] <= 1.0
+    assert "progress_mae" not in result  # this policy has no progress head
+
+
+def test_open_loop_scores_a_progress_head_against_the_labels(act_file: Path) -> None:
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from open_loop import open_loop
+
+    class AlwaysDone(_HoldPolicy):
+        def infer(self, obs: dict) -> dict:
+            return {**super().infer(obs), "progress": 1.0}
+
+    result = open_loop(AlwaysDone(), act_file, windows=8, history=3, stride=2)
+    assert 0.0 < result["progress_mae"] <= 1.0
+    assert result["progress_above_0.9_while_label_below_0.8"] == 1.0
