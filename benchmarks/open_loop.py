@@ -96,8 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
     args = parser.parse_args(argv)
 
-    from cli.evaluate import parse_policy_args
-    from policies.registry import make_policy
+    from policies.registry import default_checkpoint, make_policy, parse_policy_args
 
     kwargs = parse_policy_args(args.policy_arg)
     if args.checkpoint:
@@ -105,7 +104,9 @@ def main(argv: list[str] | None = None) -> int:
     policy = make_policy(args.policy, **kwargs)
     start = time.perf_counter()
     result = open_loop(policy, args.data, args.windows, args.history, args.stride, args.seed)
-    result.update(policy=args.policy, checkpoint=args.checkpoint, data=str(args.data),
+    result.update(policy=args.policy,
+                  checkpoint=args.checkpoint or default_checkpoint(args.policy, **kwargs),
+                  data=str(args.data),
                   policy_args=args.policy_arg,
                   seed=args.seed, wall_s=round(time.perf_counter() - start, 1))
     args.out.mkdir(parents=True, exist_ok=True)

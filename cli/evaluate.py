@@ -2,28 +2,15 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
 import typer
 
+from policies.registry import parse_policy_args
+
 POLICY_HELP = ("scripted, graphpoint, dp3, point_policy, act, diffusion_policy, remote, or an "
                "import path such as my_pkg.my_module:make_policy")
-
-
-def parse_policy_args(pairs: list[str]) -> dict[str, Any]:
-    """``["url=ws://h:8000", "temperature=0.5"]`` -> kwargs (values read as JSON when they can)."""
-    kwargs: dict[str, Any] = {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep or not key.strip():
-            raise ValueError(f"--policy-arg needs KEY=VALUE, got {pair!r}")
-        try:
-            kwargs[key.strip()] = json.loads(value)
-        except json.JSONDecodeError:
-            kwargs[key.strip()] = value
-    return kwargs
 
 
 def evaluate(

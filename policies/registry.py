@@ -7,6 +7,7 @@ plug their own policy in without editing CoMani.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 from typing import Any
 
@@ -33,15 +34,35 @@ TRAINERS: dict[str, str] = {
 }
 
 
+#: name -> ``"module:callable"``, ``default_checkpoint(variant=None, **kwargs) -> path | None``:
+#: the checkpoint its factory loads when given none, so that run records name (and hash) the
+#: weights a run used even when the user did not say.
+DEFAULT_CHECKPOINTS: dict[str, str] = {
+    "graphpoint": "policies.graphpoint:default_checkpoint",
+}
+
+
 class UnknownPolicyError(LookupError):
     pass
 
 
-def register_policy(name: str, target: str, trainer: str | None = None) -> None:
-    """Add a policy under ``name`` (``target`` is ``"module:callable"``)."""
+def register_policy(name: str, target: str, trainer: str | None = None,
+                    default_checkpoint: str | None = None) -> None:
+    """Add a policy under ``name`` (``target``, ``trainer`` and ``default_checkpoint`` are
+    ``"module:callable"`` strings, see the tables above)."""
     POLICIES[name] = target
     if trainer:
         TRAINERS[name] = trainer
+    if default_checkpoint:
+        DEFAULT_CHECKPOINTS[name] = default_checkpoint
+
+
+def default_checkpoint(spec: str, variant: str | None = None, **kwargs: Any) -> str | None:
+    """The checkpoint policy ``spec`` loads when built with ``variant`` and factory ``kwargs``
+    but no checkpoint (None: it needs no weights, or says nothing about them)."""
+    target = DEFAULT_CHECKPOINTS.get(spec)
+    found = _load(target)(variant=variant, **kwargs) if target else None
+    return None if found is None else str(found)
 
 
 def _load(target: str) -> Callable[..., Any]:
@@ -63,6 +84,21 @@ def resolve(spec: str, table: dict[str, str], what: str) -> Callable[..., Any]:
         f"unknown {what} {spec!r}; choose one of: {', '.join(sorted(table))}, "
         "or give an import path such as my_pkg.my_module:make_policy"
     )
+
+
+def parse_policy_args(pairs: list[str]) -> dict[str, Any]:
+    """``--policy-arg`` pairs ``["url=ws://h:8000", "temperature=0.5"]`` -> ``make_policy``
+    kwargs (values read as JSON when they can)."""
+    kwargs: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"--policy-arg needs KEY=VALUE, got {pair!r}")
+        try:
+            kwargs[key.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            kwargs[key.strip()] = value
+    return kwargs
 
 
 def make_policy(spec: str, **kwargs: Any) -> Any:

@@ -330,7 +330,7 @@ def test_cli_evaluate_runs_and_resumes(tmp_path: Path) -> None:
 
 
 def test_cli_policy_args_are_parsed_as_json_when_possible() -> None:
-    from cli.evaluate import parse_policy_args
+    from policies.registry import parse_policy_args
 
     assert parse_policy_args(["url=ws://h:1", "n=3", "flag=true"]) == {
         "url": "ws://h:1", "n": 3, "flag": True}

@@ -19,6 +19,20 @@ def test_variant_without_checkpoint_is_a_clear_error():
         make_policy(variant="no_rpc")
 
 
+def test_a_run_without_checkpoint_records_the_shipped_one_and_its_hash():
+    from comani.evaluation.records import sha256_of
+    from comani.evaluation.runner import _run_config
+
+    def recorded(variant=None, **policy_kwargs):
+        config, _ = _run_config("graphpoint", "mod", "0", 1, "es", None, variant, "none", 0,
+                                None, policy_kwargs)
+        return config.checkpoint, config.checkpoint_sha256
+
+    assert recorded() == (str(SHIPPED_CHECKPOINT.resolve()), sha256_of(SHIPPED_CHECKPOINT))
+    assert recorded(variant="no_rpc") == (None, None)  # nothing ships: make_policy says so
+    assert recorded(config="tiny") == (None, None)  # an untrained model was asked for
+
+
 @pytest.mark.sim
 def test_shipped_checkpoint_acts_in_the_simulator():
     from comani.evaluation import run_episode

@@ -210,7 +210,7 @@ def _run_config(policy: str, suite: str, tasks: str | None, trials: int | None, 
                 max_steps: int | None, policy_kwargs: Mapping[str, Any]
                 ) -> tuple[RunConfig, tuple[Task, ...]]:
     """Validate what the user typed (one clear error each) before anything is started."""
-    from policies.registry import POLICIES, resolve
+    from policies.registry import POLICIES, default_checkpoint, resolve
 
     suite_value = Suite.parse(suite)
     chosen = parse_task_list(tasks, suite_value)
@@ -227,6 +227,8 @@ def _run_config(policy: str, suite: str, tasks: str | None, trials: int | None, 
         raise EvaluationError(f"unknown record mode {record!r}; choose one of: "
                               f"{', '.join(RECORD_MODES)}")
     resolve(policy, POLICIES, "policy")  # unknown names fail here, listing the valid ones
+    if checkpoint is None:  # record the weights the policy will load on its own
+        checkpoint = default_checkpoint(policy, variant, **policy_kwargs)
     sha = None
     if checkpoint is not None and Path(checkpoint).exists():
         checkpoint = str(Path(checkpoint).resolve())

@@ -25,7 +25,7 @@ from policies.graphpoint.modeling_graphpoint import GraphPointModel, GraphPointP
 SHIPPED_CHECKPOINT = Path(__file__).parent / "checkpoints" / "graphpoint-small-mod-act.pt"
 
 __all__ = ["CONFIGS", "SHIPPED_CHECKPOINT", "VARIANTS", "GraphPointConfig", "GraphPointModel",
-           "GraphPointPolicy", "get_config", "load_model", "make_policy"]
+           "GraphPointPolicy", "default_checkpoint", "get_config", "load_model", "make_policy"]
 
 
 def load_model(checkpoint: str | Path) -> GraphPointModel:
@@ -44,6 +44,13 @@ def load_model(checkpoint: str | Path) -> GraphPointModel:
                      config=config.to_dict())
     model.load_state_dict(state["model"])
     return model
+
+
+def default_checkpoint(variant: str | None = None, config: str | None = None,
+                       **_: Any) -> Path | None:
+    """What :func:`make_policy` loads without a checkpoint: the shipped one for the full model,
+    nothing when a ``config`` (untrained) or a ``variant`` is asked for."""
+    return SHIPPED_CHECKPOINT if variant is None and config is None else None
 
 
 def make_policy(checkpoint: str | Path | None = None, variant: str | None = None,
@@ -70,16 +77,16 @@ def make_policy(checkpoint: str | Path | None = None, variant: str | None = None
                          f"{', '.join(precisions)}")
 
     set_inference_threads(threads)
-    if checkpoint is None and config is None:
-        if variant is not None:
+    if checkpoint is None:
+        checkpoint = default_checkpoint(variant, config)
+        if checkpoint is None and config is None:
             raise ValueError(
                 f"no checkpoint ships for variant {variant!r}; train one with `comani train "
                 f"--policy graphpoint --variant {variant} --data D` and pass --checkpoint")
-        if not SHIPPED_CHECKPOINT.exists():
+        if checkpoint is not None and not checkpoint.exists():
             raise FileNotFoundError(
-                f"the shipped GraphPoint checkpoint {SHIPPED_CHECKPOINT} is missing; rebuild it "
+                f"the shipped GraphPoint checkpoint {checkpoint} is missing; rebuild it "
                 "(docs/graphpoint.md) or pass --checkpoint")
-        checkpoint = SHIPPED_CHECKPOINT
     if checkpoint is not None:
         model = load_model(checkpoint)
         if variant is not None and model.config.variant != variant:
