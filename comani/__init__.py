@@ -1,7 +1,16 @@
 """CoMani: a benchmark for compositional robot manipulation (does the policy follow the
 instruction, or a visual shortcut?)."""
 
+import os as _os
+import sys as _sys
+
 __version__ = "0.1.0"
+
+# Headless rendering by default on Linux (Mesa EGL works on CPU-only machines). MuJoCo and
+# robosuite read MUJOCO_GL when they are first imported, so it is set here, before either can
+# be; a value the user set is kept.
+if _sys.platform.startswith("linux"):
+    _os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 def source_revision() -> str | None:

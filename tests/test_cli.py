@@ -1,7 +1,9 @@
 """The CLI as a user meets it: JSON schema of `comani tasks`, one-line errors, --version."""
 
 import json
+import os
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -111,3 +113,17 @@ def test_train_with_an_incompatible_init_checkpoint_is_one_clear_error(capsys, t
                          "--init-from", str(tmp_path / "a"), "--out", str(tmp_path / "b"))
     assert code == 2 and "Traceback" not in err
     assert "config.rpc_prob" in err and "--init-from checkpoint was trained with" in err
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the EGL default is Linux-only")
+@pytest.mark.parametrize(("given", "expected"), [(None, "egl"), ("osmesa", "osmesa")])
+def test_importing_comani_picks_headless_rendering_unless_told(given, expected):
+    """MuJoCo reads MUJOCO_GL at import: without this default every episode on a headless
+    machine failed with 'gladLoadGL error' when the variable was not exported."""
+    env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
+    if given:
+        env["MUJOCO_GL"] = given
+    code = "import comani, os; print(os.environ['MUJOCO_GL'])"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         check=True).stdout.strip()
+    assert out == expected

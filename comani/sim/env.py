@@ -15,7 +15,6 @@ controller's grip site has x along the opening instead, so the env converts betw
 from __future__ import annotations
 
 import atexit
-import os
 from collections.abc import Iterable
 from typing import Any
 
@@ -64,7 +63,6 @@ class CoManiEnv:
         camera_spec: CameraSpec | None = None,
         perception: Any | None = None,
     ) -> None:
-        os.environ.setdefault("MUJOCO_GL", "egl")
         self.suite = Suite.parse(suite)
         self.control = control
         self.image_size = int(image_size)
