@@ -21,7 +21,7 @@ import tempfile
 import time
 from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import comani  # noqa: F401  (sets the headless MUJOCO_GL default before MuJoCo loads)
 
 #: The paper's CoMani-Mod training set: 12 ID tasks x 50 demos.
 FULL_TASKS, FULL_DEMOS = 12, 50

@@ -10,7 +10,6 @@ rounds, and the best round of each is reported (the machines are shared and nois
 from __future__ import annotations
 
 import argparse
-import os
 import time
 
 import numpy as np
@@ -27,7 +26,7 @@ def best_of(rounds: int, fn) -> float:
 
 
 def main() -> None:
-    os.environ.setdefault("MUJOCO_GL", "egl")
+    import comani  # noqa: F401  (sets the headless MUJOCO_GL default before MuJoCo loads)
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--suite", default="mod")
     parser.add_argument("--steps", type=int, default=40, help="control steps per round")

@@ -6,7 +6,7 @@ import os
 
 import pytest
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import comani  # noqa: F401  (sets the headless MUJOCO_GL default before MuJoCo loads)
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
