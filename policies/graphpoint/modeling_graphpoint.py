@@ -462,7 +462,8 @@ class GraphPointModel(nn.Module):
                 seq = local(seq, cond, mask=local_masks[r],
                             rows=slice(0, c) if last else None).view(b, t, -1, d)
                 new_cls.append(seq[:, :, :c])
-                groups[r] = seq[:, :, c:]  # (empty after the last Local layer)
+                if not last:  # the last Local layer returns the CLS rows only
+                    groups[r] = seq[:, :, c:]
             tokens = torch.stack(new_cls, dim=1).reshape(b, -1, d)
             if last:
                 memory = glob(tokens, lang, mask=gmask, rows=current)
