@@ -127,14 +127,17 @@ def time_episodes(suite: str, policy: str, checkpoint: str | None, variant: str 
     """Episodes/min through the evaluation runner itself (records, checkers and all)."""
     from comani.evaluation import fakes
     from comani.evaluation.records import EPISODES_FILE, read_episodes
-    from comani.evaluation.runner import evaluate
+    from comani.evaluation.request import EvaluationRequest
+    from comani.evaluation.runner import evaluate_request
+    from comani.progress import NoProgress
 
     with tempfile.TemporaryDirectory(prefix="comani-bench-") as out_dir:
         start = time.perf_counter()
-        evaluate(policy, suite, tasks="0", trials=episodes, out_dir=out_dir,
-                 checkpoint=checkpoint, variant=variant, max_steps=max_steps, progress=False,
-                 env_factory=fakes.make_env if fake else None,
-                 episode_fn=fakes.run_episode if fake else None)
+        request = EvaluationRequest(
+            policy, suite, tasks="0", trials=episodes, out_dir=out_dir, checkpoint=checkpoint,
+            variant=variant, max_steps=max_steps, env_factory=fakes.make_env if fake else None,
+            episode_fn=fakes.run_episode if fake else None)
+        evaluate_request(request, progress=NoProgress)
         total = time.perf_counter() - start
         records = read_episodes(Path(out_dir) / EPISODES_FILE)
     in_episodes = sum(r["wall_time"] for r in records)

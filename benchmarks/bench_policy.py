@@ -47,7 +47,7 @@ TARGET_HZ = {"small": 20.0, "paper": 7.8}
 
 def synthetic_observation(n_points: int = 32, seed: int = 0) -> dict[str, np.ndarray]:
     """A plausible camera-frame observation (gripper above two objects)."""
-    from comani.sim.keypoints import gripper_keypoints
+    from comani.sim.gripper_keypoints import gripper_keypoints
 
     rng = np.random.default_rng(seed)
     rot = np.diag([1.0, -1.0, -1.0])

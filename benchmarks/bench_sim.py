@@ -72,9 +72,8 @@ def main() -> None:
     reset_s = best_of(20, lambda: env.reset(task, 1))
     first_render = best_of(1, lambda: env.render())  # builds the GL context, uploads textures
     rgb_s = best_of(10, lambda: env.render())
-    from comani.sim.camera import render_frame
 
-    depth_seg_s = best_of(10, lambda: render_frame(env, frozenset({"depth", "segmentation"})))
+    depth_seg_s = best_of(10, lambda: env.cameras.render(frozenset({"depth", "segmentation"})))
     point_keys = frozenset({"actor_points", "patient_points", "target_points"})
     perception_s = best_of(10, lambda: env.observe(point_keys))
     scene_s = best_of(10, lambda: env.observe({"scene_points"}))

@@ -14,9 +14,14 @@ import argparse
 
 import numpy as np
 
-from comani.sim.keypoints import RIGID_KEYPOINTS, gripper_keypoints, kabsch, reference_keypoints
+from comani.sim.gripper_keypoints import (
+    RIGID_KEYPOINTS,
+    gripper_keypoints,
+    kabsch,
+    reference_keypoints,
+)
 from comani.sim.rotations import rotvec_to_matrix
-from policies.common.keypoints import fit_pose
+from policies.common.keypoint_actions import fit_pose
 
 
 def four_point_fit(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -5,14 +5,12 @@ from __future__ import annotations
 import json
 from enum import Enum
 from pathlib import Path
+from typing import Annotated
 
 import typer
 
-
-class SuiteChoice(str, Enum):
-    mod = "mod"
-    act = "act"
-    seq = "seq"
+from cli.choices import SuiteChoice
+from comani.errors import CoManiValueError
 
 
 class SelectionChoice(str, Enum):
@@ -72,44 +70,78 @@ def _tasks_for(suite_name: str, tasks: str | None, include_ood: bool):
         return suite, tuple(t for t in mod if include_ood or t.split is Split.ID)
     ood = [t.label for t in chosen if t.split is Split.OOD]
     if ood and not include_ood:
-        raise ValueError(f"{', '.join(ood)} are OOD tasks (held out from training); pass "
-                         "--include-ood to generate them anyway")
+        raise CoManiValueError(f"{', '.join(ood)} are OOD tasks (held out from training); "
+                               "pass --include-ood to generate them anyway")
     return suite, chosen
 
 
 def generate(
-    suite: SuiteChoice = typer.Option(..., "--suite", "-s", help="Suite to generate for."),
-    tasks: str | None = typer.Option(
-        None, "--tasks", "-t",
-        help="Paper indices (Table I), e.g. '0,2,5-7' or 'code:3'; default: every ID task. "
-             "For seq: sequence indices, generating their atomic Mod subtasks."),
-    demos: int = typer.Option(50, "--demos", "-n", min=1, help="Successful demos per task."),
-    workers: int = typer.Option(2, "--workers", "-w", min=0,
-                                help="Worker processes (0: in this process)."),
-    out: Path | None = typer.Option(None, "--out", "-o",
-                                    help="Output HDF5 (default datasets/<suite>.hdf5)."),
-    include_ood: bool = typer.Option(False, "--include-ood",
-                                     help="Also generate OOD tasks (never trained on in the "
-                                          "paper)."),
-    obs: str = typer.Option("", "--obs", help="Extra observations: rgb,depth,scene_points."),
-    source: Path | None = typer.Option(
-        None, "--source", help="Source demos (robomimic-layout HDF5, e.g. teleoperation) "
-                               "instead of recording the scripted experts."),
-    num_sources: int = typer.Option(10, "--num-sources", min=1,
-                                    help="Expert source demos recorded per task."),
-    selection: SelectionChoice = typer.Option(SelectionChoice.nearest, "--selection",
-                                              help="Source selection per segment."),
-    seed: int = typer.Option(0, "--seed", help="Base seed of the generation scenes."),
-    max_attempts: int = typer.Option(30, "--max-attempts", min=1,
-                                     help="Attempts per demo before giving up on it."),
-    valid_fraction: float = typer.Option(0.0, "--valid-fraction", min=0.0, max=0.5,
-                                         help="Share of each task's demos in mask/valid."),
-    image_size: int = typer.Option(128, "--image-size", min=16),
-    points_every: int = typer.Option(
-        1, "--points-every", min=1,
-        help="Perceive entity points every K steps (default 1, as in evaluation); in between "
-             "they move rigidly with their object. 5 is ~1.7x faster overall."),
-    fresh: bool = typer.Option(False, "--fresh", help="Discard unfinished parts of --out."),
+    suite: Annotated[SuiteChoice, typer.Option("--suite", "-s", help="Suite to generate for.")],
+    tasks: Annotated[
+        str | None,
+        typer.Option(
+            "--tasks",
+            "-t",
+            help="Paper indices (Table I), e.g. '0,2,5-7' or 'code:3'; default: every ID task. "
+            "For seq: sequence indices, generating their atomic Mod subtasks.",
+        ),
+    ] = None,
+    demos: Annotated[
+        int, typer.Option("--demos", "-n", min=1, help="Successful demos per task.")
+    ] = 50,
+    workers: Annotated[
+        int, typer.Option("--workers", "-w", min=0, help="Worker processes (0: in this process).")
+    ] = 2,
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", "-o", help="Output HDF5 (default datasets/<suite>.hdf5)."),
+    ] = None,
+    include_ood: Annotated[
+        bool,
+        typer.Option(
+            "--include-ood", help="Also generate OOD tasks (never trained on in the paper)."
+        ),
+    ] = False,
+    obs: Annotated[
+        str, typer.Option("--obs", help="Extra observations: rgb,depth,scene_points.")
+    ] = "",
+    source: Annotated[
+        Path | None,
+        typer.Option(
+            "--source",
+            help="Source demos (robomimic-layout HDF5, e.g. teleoperation) "
+            "instead of recording the scripted experts.",
+        ),
+    ] = None,
+    num_sources: Annotated[
+        int, typer.Option("--num-sources", min=1, help="Expert source demos recorded per task.")
+    ] = 10,
+    selection: Annotated[
+        SelectionChoice, typer.Option("--selection", help="Source selection per segment.")
+    ] = SelectionChoice.nearest,
+    seed: Annotated[int, typer.Option("--seed", help="Base seed of the generation scenes.")] = 0,
+    max_attempts: Annotated[
+        int, typer.Option("--max-attempts", min=1, help="Attempts per demo before giving up on it.")
+    ] = 30,
+    valid_fraction: Annotated[
+        float,
+        typer.Option(
+            "--valid-fraction", min=0.0, max=0.5, help="Share of each task's demos in mask/valid."
+        ),
+    ] = 0.0,
+    image_size: Annotated[int, typer.Option("--image-size", min=16)] = 128,
+    points_every: Annotated[
+        int,
+        typer.Option(
+            "--points-every",
+            min=1,
+            help="Perceive entity points every K steps (default 1, as in evaluation); in between "
+            "they move rigidly with their object. 5 is ~1.7x faster overall.",
+        ),
+    ] = 1,
+    fresh: Annotated[
+        bool, typer.Option("--fresh", help="Discard unfinished parts of --out.")
+    ] = False,
 ) -> None:
     """Generate demonstrations with MimicGen (resumable: rerun the same command after a crash)."""
     from rich.console import Console
@@ -146,9 +178,10 @@ def generate(
     labels = ", ".join(f"{t.label} (code:{t.code_id.value})" for t in task_list)
     console.print(f"generating {demos} demos x {len(task_list)} tasks -> {out}\n  {labels}")
     try:
+        from cli.progress import generate_columns, rich_progress
         from comani.datagen.generate import run_generation
 
-        report = run_generation(settings, console)
+        report = run_generation(settings, console, rich_progress(generate_columns, console))
     except (GenerationError, OSError) as exc:
         _fail(generation_failure(out, exc))
     console.print(f"[green]{report.demos} demos in {report.out}[/] ({report.new_demos} new, "
@@ -162,9 +195,10 @@ dataset_app = typer.Typer(help="Inspect and check generated datasets.", no_args_
 
 
 @dataset_app.command("info")
-def info(path: Path = typer.Argument(..., help="Dataset HDF5 file."),
-         as_json: bool = typer.Option(False, "--json", help="Print JSON instead of tables.")
-         ) -> None:
+def info(
+    path: Annotated[Path, typer.Argument(help="Dataset HDF5 file.")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of tables.")] = False,
+) -> None:
     """Summarise a dataset: demos and lengths per task, observation keys, generation stats."""
     from rich.console import Console
     from rich.table import Table
@@ -224,10 +258,12 @@ def info(path: Path = typer.Argument(..., help="Dataset HDF5 file."),
 
 
 @dataset_app.command("verify")
-def verify(path: Path = typer.Argument(..., help="Dataset HDF5 file."),
-           limit: int | None = typer.Option(None, "--limit", min=1,
-                                            help="Replay only the first N."),
-           ) -> None:
+def verify(
+    path: Annotated[Path, typer.Argument(help="Dataset HDF5 file.")],
+    limit: Annotated[
+        int | None, typer.Option("--limit", min=1, help="Replay only the first N.")
+    ] = None,
+) -> None:
     """Replay every demo from its stored initial state and check it with the ACSR checker."""
     from rich.console import Console
     from rich.progress import track
@@ -267,14 +303,19 @@ def verify(path: Path = typer.Argument(..., help="Dataset HDF5 file."),
 
 
 @dataset_app.command("add-obs")
-def add_obs(path: Path = typer.Argument(..., help="Dataset HDF5 file (left unchanged)."),
-            obs: str = typer.Option(..., "--obs", help="Keys to render: rgb,depth,scene_points."),
-            out: Path = typer.Option(..., "--out", "-o", help="Where to write the copy."),
-            per_task: int | None = typer.Option(None, "--per-task", min=1,
-                                                help="Keep only the first N demos of each task."),
-            image_size: int | None = typer.Option(None, "--image-size", min=16,
-                                                  help="Image side (default: the dataset's)."),
-            ) -> None:
+def add_obs(
+    path: Annotated[Path, typer.Argument(help="Dataset HDF5 file (left unchanged).")],
+    obs: Annotated[str, typer.Option("--obs", help="Keys to render: rgb,depth,scene_points.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Where to write the copy.")],
+    per_task: Annotated[
+        int | None,
+        typer.Option("--per-task", min=1, help="Keep only the first N demos of each task."),
+    ] = None,
+    image_size: Annotated[
+        int | None,
+        typer.Option("--image-size", min=16, help="Image side (default: the dataset's)."),
+    ] = None,
+) -> None:
     """Render extra observations (images, scene points) from the stored states into a copy."""
     from rich.console import Console
     from rich.progress import Progress
@@ -298,10 +339,10 @@ def add_obs(path: Path = typer.Argument(..., help="Dataset HDF5 file (left uncha
 
 
 @dataset_app.command("export-lerobot")
-def export_lerobot_cmd(path: Path = typer.Argument(..., help="Dataset HDF5 file."),
-                       out: Path = typer.Option(..., "--out", "-o",
-                                                help="New folder for the LeRobot dataset."),
-                       ) -> None:
+def export_lerobot_cmd(
+    path: Annotated[Path, typer.Argument(help="Dataset HDF5 file.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="New folder for the LeRobot dataset.")],
+) -> None:
     """Write the dataset in the LeRobot v3.0 layout (LeRobotDataset reads it; no images)."""
     from rich.console import Console
     from rich.progress import Progress
@@ -323,18 +364,29 @@ def export_lerobot_cmd(path: Path = typer.Argument(..., help="Dataset HDF5 file.
 
 
 @dataset_app.command("pack")
-def pack_cmd(paths: list[Path] = typer.Argument(..., help="Dataset HDF5 file(s)."),
-             out: Path = typer.Option(..., "--out", "-o", help="The pack file to write."),
-             split: str = typer.Option("train", "--split", help="Mask to pack (train, valid) "
-                                       "or 'all'."),
-             include_ood: bool = typer.Option(False, "--include-ood",
-                                              help="Also pack OOD-task demos."),
-             precision: str = typer.Option("float16", "--precision", help="float16 (points, "
-                                           "TCP pose, progress) or float32 (exact)."),
-             text_encoder: str = typer.Option("minilm", "--text-encoder", help="Encoder "
-                                              "whose embeddings the pack carries (minilm; "
-                                              "fake for tests)."),
-             ) -> None:
+def pack_cmd(
+    paths: Annotated[list[Path], typer.Argument(help="Dataset HDF5 file(s).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="The pack file to write.")],
+    split: Annotated[
+        str, typer.Option("--split", help="Mask to pack (train, valid) or 'all'.")
+    ] = "train",
+    include_ood: Annotated[
+        bool, typer.Option("--include-ood", help="Also pack OOD-task demos.")
+    ] = False,
+    precision: Annotated[
+        str,
+        typer.Option(
+            "--precision", help="float16 (points, TCP pose, progress) or float32 (exact)."
+        ),
+    ] = "float16",
+    text_encoder: Annotated[
+        str,
+        typer.Option(
+            "--text-encoder",
+            help="Encoder whose embeddings the pack carries (minilm; fake for tests).",
+        ),
+    ] = "minilm",
+) -> None:
     """Write a compact GraphPoint training pack: no simulator or text encoder needed to train."""
     from policies.common.dataset import DatasetFormatError
     from policies.common.pack import describe, write_pack

@@ -3,12 +3,16 @@ extras) and print each problem with its fix."""
 
 from __future__ import annotations
 
+from typing import Annotated
+
 import typer
 
 
 def doctor(
-    render: bool = typer.Option(True, "--render/--no-render",
-                                help="Try a test render with the MUJOCO_GL backend."),
+    render: Annotated[
+        bool,
+        typer.Option("--render/--no-render", help="Try a test render with the MUJOCO_GL backend."),
+    ] = True,
 ) -> None:
     """Check this machine's stack; exit 1 when something CoMani needs is broken."""
     from rich.console import Console

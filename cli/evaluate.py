@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import typer
 
-from policies.registry import POLICIES, parse_policy_args
+from cli.choices import PERCEPTION_FORMS, SUITE_NAMES
+from comani.errors import CoManiError
+from comani.policy_registry import POLICIES, parse_policy_args
 
 DEVICE_HELP = ("cpu (default), cuda, cuda:N or auto (CUDA when available) for the policy's "
                "torch model; worker processes may share one GPU. Not part of the run's identity.")
@@ -30,63 +32,139 @@ POLICY_HELP = (", ".join(POLICIES) + ", or an import path such as my_pkg.my_modu
 
 
 def evaluate(
-    policy: str = typer.Option(..., "--policy", "-p", help=POLICY_HELP),
-    suite: str = typer.Option(..., "--suite", "-s", help="mod, act or seq."),
-    tasks: str | None = typer.Option(None, "--tasks", "-t", help="Paper indices (Table I): "
-                                     "'0,2,5-7', 'id', 'ood', or 'code:3' for a code ID. "
-                                     "Default: all."),
-    trials: int | None = typer.Option(None, "--trials", "-n", help="Trials per task (trial k "
-                                      "starts from matched initial state k). Default: the "
-                                      "paper's 30 per atomic task, 20 per sequence."),
-    switch: str = typer.Option("es", "--switch", help="Subtask switching: es (environment) or "
-                               "ss (the policy's predicted progress)."),
-    workers: int = typer.Option(1, "--workers", "-w", help="Parallel workers (one env each)."),
-    backend: str = typer.Option("local", "--backend", help="local (worker processes) or ray."),
-    ray_address: str | None = typer.Option(None, "--ray-address", help="Ray cluster address "
-                                           "(default: start a local Ray)."),
-    out: Path | None = typer.Option(None, "--out", "-o", help="Run directory (default "
-                                    "runs/<policy>-<suite>). Rerunning resumes it."),
-    checkpoint: str | None = typer.Option(None, "--checkpoint", "-c", help="Policy weights."),
-    variant: str | None = typer.Option(None, "--variant", help="Policy variant (ablations)."),
-    record: str = typer.Option("none", "--record", help="Replays (.rrd) to keep: none, "
-                               "failures or all."),
-    seed: int = typer.Option(0, "--seed", help="Run seed; episode seeds derive from it."),
-    max_steps: int | None = typer.Option(None, "--max-steps", help="Cap on steps per episode "
-                                         "(default: the task's budget)."),
-    image_size: int = typer.Option(128, "--image-size", help="Camera resolution (pixels)."),
-    policy_arg: list[str] = typer.Option([], "--policy-arg", help="Extra KEY=VALUE for the "
-                                         "policy factory, e.g. url=ws://gpu-host:8000."),
-    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
-    device: str = typer.Option("cpu", "--device", help=DEVICE_HELP),
-    policy_timeout: float | None = typer.Option(
-        None, "--policy-timeout", help="Seconds one policy call (reset or infer) may take; a "
-        "longer one ends its episode as an error record, which a rerun plays again."),
-    allow_leakage: bool = typer.Option(False, "--allow-leakage", help="Evaluate OOD tasks the "
-                                       "checkpoint was trained on anyway; records and tables "
-                                       "mark them."),
-    perception: str = typer.Option("oracle", "--perception", help="Perception stress setting: "
-                                   "oracle, noisy:erode=2, noisy:erode=1,dropout=0.2,"
-                                   "jitter=0.005, delay:steps=5, or cameras (front, wrist, "
-                                   "shoulder, front+wrist). Part of the run's identity."),
-    env_factory: str | None = typer.Option(None, "--env-factory", hidden=True, help="module:"
-                                           "function building the env (tests, other sims)."),
-    episode_fn: str | None = typer.Option(None, "--episode-fn", hidden=True,
-                                          help="module:function playing one episode."),
+    policy: Annotated[str, typer.Option("--policy", "-p", help=POLICY_HELP)],
+    suite: Annotated[str, typer.Option("--suite", "-s", help=f"{SUITE_NAMES}.")],
+    tasks: Annotated[
+        str | None,
+        typer.Option(
+            "--tasks",
+            "-t",
+            help="Paper indices (Table I): "
+            "'0,2,5-7', 'id', 'ood', or 'code:3' for a code ID. "
+            "Default: all.",
+        ),
+    ] = None,
+    trials: Annotated[
+        int | None,
+        typer.Option(
+            "--trials",
+            "-n",
+            help="Trials per task (trial k "
+            "starts from matched initial state k). Default: the "
+            "paper's 30 per atomic task, 20 per sequence.",
+        ),
+    ] = None,
+    switch: Annotated[
+        str,
+        typer.Option(
+            "--switch",
+            help="Subtask switching: es (environment) or ss (the policy's predicted progress).",
+        ),
+    ] = "es",
+    workers: Annotated[
+        int, typer.Option("--workers", "-w", help="Parallel workers (one env each).")
+    ] = 1,
+    backend: Annotated[
+        str, typer.Option("--backend", help="local (worker processes) or ray.")
+    ] = "local",
+    ray_address: Annotated[
+        str | None,
+        typer.Option("--ray-address", help="Ray cluster address (default: start a local Ray)."),
+    ] = None,
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            "--out",
+            "-o",
+            help="Run directory (default runs/<policy>-<suite>). Rerunning resumes it.",
+        ),
+    ] = None,
+    checkpoint: Annotated[
+        str | None, typer.Option("--checkpoint", "-c", help="Policy weights.")
+    ] = None,
+    variant: Annotated[
+        str | None, typer.Option("--variant", help="Policy variant (ablations).")
+    ] = None,
+    record: Annotated[
+        str, typer.Option("--record", help="Replays (.rrd) to keep: none, failures or all.")
+    ] = "none",
+    seed: Annotated[
+        int, typer.Option("--seed", help="Run seed; episode seeds derive from it.")
+    ] = 0,
+    max_steps: Annotated[
+        int | None,
+        typer.Option("--max-steps", help="Cap on steps per episode (default: the task's budget)."),
+    ] = None,
+    image_size: Annotated[
+        int, typer.Option("--image-size", help="Camera resolution (pixels).")
+    ] = 128,
+    policy_arg: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--policy-arg",
+            help="Extra KEY=VALUE for the policy factory, e.g. url=ws://gpu-host:8000.",
+        ),
+    ] = None,
+    progress: Annotated[
+        bool, typer.Option("--progress/--no-progress", help="Show a progress bar.")
+    ] = True,
+    device: Annotated[str, typer.Option("--device", help=DEVICE_HELP)] = "cpu",
+    policy_timeout: Annotated[
+        float | None,
+        typer.Option(
+            "--policy-timeout",
+            help="Seconds one policy call (reset or infer) may take; a "
+            "longer one ends its episode as an error record, which a rerun plays again.",
+        ),
+    ] = None,
+    allow_leakage: Annotated[
+        bool,
+        typer.Option(
+            "--allow-leakage",
+            help="Evaluate OOD tasks the "
+            "checkpoint was trained on anyway; records and tables "
+            "mark them.",
+        ),
+    ] = False,
+    perception: Annotated[
+        str,
+        typer.Option(
+            "--perception",
+            help=f"Perception stress setting: {PERCEPTION_FORMS}. Part of the run's identity.",
+        ),
+    ] = "oracle",
+    env_factory: Annotated[
+        str | None,
+        typer.Option(
+            "--env-factory",
+            hidden=True,
+            help="module:function building the env (tests, other sims).",
+        ),
+    ] = None,
+    episode_fn: Annotated[
+        str | None,
+        typer.Option("--episode-fn", hidden=True, help="module:function playing one episode."),
+    ] = None,
 ) -> None:
     """Evaluate a policy on a suite under the paper's protocol; resumable, parallel."""
     from rich.console import Console
 
     use_device(device)
 
-    from comani.evaluation.runner import evaluate as run
+    from cli.progress import evaluate_columns, rich_progress
+    from comani.evaluation.request import EvaluationRequest
+    from comani.evaluation.runner import evaluate_request
+    from comani.progress import NoProgress
 
-    summary = run(
+    request = EvaluationRequest(
         policy, suite, tasks=tasks, trials=trials, switch=switch, workers=workers,
         backend=backend, ray_address=ray_address, out_dir=out, checkpoint=checkpoint,
         variant=variant, record=record, seed=seed, max_steps=max_steps, image_size=image_size,
-        policy_kwargs=parse_policy_args(policy_arg), progress=progress,
-        env_factory=env_factory, episode_fn=episode_fn, allow_leakage=allow_leakage,
-        policy_timeout=policy_timeout, perception=perception)
+        policy_kwargs=parse_policy_args(policy_arg or []), env_factory=env_factory,
+        episode_fn=episode_fn, allow_leakage=allow_leakage, policy_timeout=policy_timeout,
+        perception=perception)
+    summary = evaluate_request(
+        request, progress=rich_progress(evaluate_columns) if progress else NoProgress)
     console = Console()
     rate = "--" if summary.finished == 0 else f"{100 * summary.success_rate:.1f}%"
     console.print(f"[bold]{summary.finished}/{summary.planned}[/] episodes in {summary.out_dir} "
@@ -106,14 +184,30 @@ def evaluate(
 
 
 def replay(
-    target: Path = typer.Argument(..., help="A run directory (from `comani evaluate --record`) "
-                                  "or an .rrd file."),
-    episode: int | None = typer.Option(None, "--episode", "-e", help="Record number K (line K of "
-                                       "episodes.jsonl, from 0); omit to list the replays."),
-    export: Path | None = typer.Option(None, "--export", help="Write frames to an .mp4 video "
-                                       "or a .png contact sheet instead of opening the viewer."),
-    fps: int = typer.Option(20, "--fps", help="Video frame rate (the control rate is 20 Hz)."),
-    frames: int = typer.Option(8, "--frames", help="Frames in a .png contact sheet."),
+    target: Annotated[
+        Path,
+        typer.Argument(help="A run directory (from `comani evaluate --record`) or an .rrd file."),
+    ],
+    episode: Annotated[
+        int | None,
+        typer.Option(
+            "--episode",
+            "-e",
+            help="Record number K (line K of episodes.jsonl, from 0); omit to list the replays.",
+        ),
+    ] = None,
+    export: Annotated[
+        Path | None,
+        typer.Option(
+            "--export",
+            help="Write frames to an .mp4 video "
+            "or a .png contact sheet instead of opening the viewer.",
+        ),
+    ] = None,
+    fps: Annotated[
+        int, typer.Option("--fps", help="Video frame rate (the control rate is 20 Hz).")
+    ] = 20,
+    frames: Annotated[int, typer.Option("--frames", help="Frames in a .png contact sheet.")] = 8,
 ) -> None:
     """Open an episode replay in the rerun viewer, or export its camera frames."""
     from comani.replay import export_frames, open_viewer
@@ -167,37 +261,84 @@ def _replay_of(run_dir: Path, episode: int | None) -> Path | None:
 
 
 def bench(
-    suite: str = typer.Option("mod", "--suite", "-s", help="Suite whose scene to measure."),
-    policy: str = typer.Option("scripted", "--policy", "-p", help=POLICY_HELP),
-    checkpoint: str | None = typer.Option(None, "--checkpoint", "-c"),
-    variant: str | None = typer.Option(None, "--variant"),
-    episodes: int = typer.Option(2, "--episodes", help="Episodes to time."),
-    steps: int = typer.Option(200, "--steps", help="env.step calls to time."),
-    calls: int = typer.Option(50, "--calls", help="policy.infer calls to time."),
-    max_steps: int | None = typer.Option(None, "--max-steps", help="Cap on steps per episode."),
-    out: Path = typer.Option(Path("benchmarks/results"), "--out", "-o", help="Where the JSON "
-                             "goes."),
-    fake: bool = typer.Option(False, "--fake", help="Time the pipeline on the fake env (no "
-                              "MuJoCo): a smoke test of the benchmark itself."),
-    graphpoint_sizes: str | None = typer.Option(
-        None, "--graphpoint-sizes", help="Instead: GraphPoint's latency per 10-action chunk at "
-        "these config sizes (e.g. small,paper; untrained weights, no simulator), against the "
-        "20 Hz / 7.8 Hz targets (benchmarks/bench_policy.py)."),
-    encoder_precision: str = typer.Option(
-        "float32", "--encoder-precision", help="With --graphpoint-sizes: float32 and/or "
-        "bfloat16 (comma-separated) for GraphPoint's encoder."),
-    threads: int | None = typer.Option(None, "--threads", help="With --graphpoint-sizes: torch "
-                                       "threads (default: the inference default, 1)."),
-    freeze: str = typer.Option("yes", "--freeze", help="With --graphpoint-sizes: yes (default: "
-                               "TorchScript-frozen encoder and flow) and/or no (eager)."),
-    train_steps: int = typer.Option(0, "--train-steps", min=0, help="With --graphpoint-sizes: "
-                                    "also time this many training steps per size."),
-    train_precision: str = typer.Option(
-        "float32", "--train-precision", help="With --train-steps: float32 and/or bfloat16 "
-        "(autocast), comma-separated, timed side by side."),
-    batch_size: int | None = typer.Option(None, "--batch-size", min=1, help="With --train-steps: "
-                                          "batch size (default: each config's)."),
-    device: str = typer.Option("cpu", "--device", help=DEVICE_HELP),
+    suite: Annotated[
+        str, typer.Option("--suite", "-s", help="Suite whose scene to measure.")
+    ] = "mod",
+    policy: Annotated[str, typer.Option("--policy", "-p", help=POLICY_HELP)] = "scripted",
+    checkpoint: Annotated[str | None, typer.Option("--checkpoint", "-c")] = None,
+    variant: Annotated[str | None, typer.Option("--variant")] = None,
+    episodes: Annotated[int, typer.Option("--episodes", help="Episodes to time.")] = 2,
+    steps: Annotated[int, typer.Option("--steps", help="env.step calls to time.")] = 200,
+    calls: Annotated[int, typer.Option("--calls", help="policy.infer calls to time.")] = 50,
+    max_steps: Annotated[
+        int | None, typer.Option("--max-steps", help="Cap on steps per episode.")
+    ] = None,
+    out: Annotated[Path, typer.Option("--out", "-o", help="Where the JSON goes.")] = Path(
+        "benchmarks/results"
+    ),
+    fake: Annotated[
+        bool,
+        typer.Option(
+            "--fake",
+            help="Time the pipeline on the fake env (no "
+            "MuJoCo): a smoke test of the benchmark itself.",
+        ),
+    ] = False,
+    graphpoint_sizes: Annotated[
+        str | None,
+        typer.Option(
+            "--graphpoint-sizes",
+            help="Instead: GraphPoint's latency per 10-action chunk at "
+            "these config sizes (e.g. small,paper; untrained weights, no simulator), against the "
+            "20 Hz / 7.8 Hz targets (benchmarks/bench_policy.py).",
+        ),
+    ] = None,
+    encoder_precision: Annotated[
+        str,
+        typer.Option(
+            "--encoder-precision",
+            help="With --graphpoint-sizes: float32 and/or "
+            "bfloat16 (comma-separated) for GraphPoint's encoder.",
+        ),
+    ] = "float32",
+    threads: Annotated[
+        int | None,
+        typer.Option(
+            "--threads",
+            help="With --graphpoint-sizes: torch threads (default: the inference default, 1).",
+        ),
+    ] = None,
+    freeze: Annotated[
+        str,
+        typer.Option(
+            "--freeze",
+            help="With --graphpoint-sizes: yes (default: "
+            "TorchScript-frozen encoder and flow) and/or no (eager).",
+        ),
+    ] = "yes",
+    train_steps: Annotated[
+        int,
+        typer.Option(
+            "--train-steps",
+            min=0,
+            help="With --graphpoint-sizes: also time this many training steps per size.",
+        ),
+    ] = 0,
+    train_precision: Annotated[
+        str,
+        typer.Option(
+            "--train-precision",
+            help="With --train-steps: float32 and/or bfloat16 "
+            "(autocast), comma-separated, timed side by side.",
+        ),
+    ] = "float32",
+    batch_size: Annotated[
+        int | None,
+        typer.Option(
+            "--batch-size", min=1, help="With --train-steps: batch size (default: each config's)."
+        ),
+    ] = None,
+    device: Annotated[str, typer.Option("--device", help=DEVICE_HELP)] = "cpu",
 ) -> None:
     """Episodes/min, env steps/s versus raw MuJoCo, and policy latency per call."""
     resolved = use_device(device)
@@ -224,7 +365,7 @@ def _load_benchmark(name: str) -> Any:
 
     path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
     if not path.exists():
-        raise FileNotFoundError(f"{path} is missing: `comani bench` runs from a source checkout")
+        raise CoManiError(f"{path} is missing: `comani bench` runs from a source checkout")
     spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(spec)
     assert spec.loader is not None
@@ -233,15 +374,19 @@ def _load_benchmark(name: str) -> Any:
 
 
 def serve(
-    policy: str = typer.Option(..., "--policy", "-p", help=POLICY_HELP),
-    checkpoint: str | None = typer.Option(None, "--checkpoint", "-c"),
-    variant: str | None = typer.Option(None, "--variant"),
-    host: str = typer.Option("127.0.0.1", "--host", help="Interface to listen on (0.0.0.0 to "
-                             "accept other machines)."),
-    port: int = typer.Option(8000, "--port"),
-    policy_arg: list[str] = typer.Option([], "--policy-arg", help="Extra KEY=VALUE for the "
-                                         "policy factory."),
-    device: str = typer.Option("cpu", "--device", help=DEVICE_HELP),
+    policy: Annotated[str, typer.Option("--policy", "-p", help=POLICY_HELP)],
+    checkpoint: Annotated[str | None, typer.Option("--checkpoint", "-c")] = None,
+    variant: Annotated[str | None, typer.Option("--variant")] = None,
+    host: Annotated[
+        str,
+        typer.Option("--host", help="Interface to listen on (0.0.0.0 to accept other machines)."),
+    ] = "127.0.0.1",
+    port: Annotated[int, typer.Option("--port")] = 8000,
+    policy_arg: Annotated[
+        list[str] | None,
+        typer.Option("--policy-arg", help="Extra KEY=VALUE for the policy factory."),
+    ] = None,
+    device: Annotated[str, typer.Option("--device", help=DEVICE_HELP)] = "cpu",
 ) -> None:
     """Serve a CoMani policy over a websocket, for `comani evaluate --policy remote`.
 
@@ -251,12 +396,12 @@ def serve(
 
     use_device(device)
 
-    from policies.registry import POLICIES, make_policy, resolve
+    from comani.policy_registry import POLICIES, make_policy, resolve
     from policies.remote import PolicyServer, ServeError
 
     resolve(policy, POLICIES, "policy")  # an unknown name is one line listing the valid ones
     factory = partial(make_policy, policy, checkpoint=checkpoint, variant=variant,
-                      **parse_policy_args(policy_arg))
+                      **parse_policy_args(policy_arg or []))
     try:  # fail now, not on the first connection, if the policy cannot be built
         probe = factory()
     except Exception as exc:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import importlib
 import os
 import sys
+from typing import Annotated
 
 # Idle OpenMP threads spin by default; on a loaded 2-core machine that made torch inference
 # 10-100x slower (measured in benchmarks/bench_policy.py). Set before anything imports torch.
@@ -22,6 +23,7 @@ except ImportError:  # pragma: no cover
     from click import exceptions as click_exceptions
 
 from comani import __version__
+from comani.errors import CoManiError
 
 app = typer.Typer(
     name="comani",
@@ -44,9 +46,12 @@ def _version(value: bool) -> None:
 
 @app.callback()
 def _root(
-    version: bool = typer.Option(
-        False, "--version", callback=_version, is_eager=True, help="Print the version and exit."
-    ),
+    version: Annotated[
+        bool,
+        typer.Option(
+            "--version", callback=_version, is_eager=True, help="Print the version and exit."
+        ),
+    ] = False,
 ) -> None:
     """CoMani benchmark toolkit."""
 
@@ -55,13 +60,37 @@ for _name in COMMAND_MODULES:
     importlib.import_module(_name).register(app)
 
 
-#: Errors that come from what the user typed or pointed at (a bad task, a corrupt file): shown as
-#: one line. Anything else is a bug and keeps its traceback. COMANI_DEBUG=1 shows tracebacks always.
-USER_ERRORS = (ValueError, LookupError, FileNotFoundError, PermissionError)
+#: Builtin errors that CoMani's own code still raises for some user mistakes (``raise
+#: ValueError(...)`` not yet turned into a :class:`~comani.errors.CoManiError` subclass). They
+#: are shown as one line only when CoMani's code raised them; the same types raised inside a
+#: library (numpy, torch, h5py, ...) are bugs and keep their traceback.
+_BUILTIN_USER_ERRORS = (ValueError, LookupError, FileNotFoundError, PermissionError)
+#: Top-level packages whose frames count as CoMani's own code.
+_OWN_PACKAGES = frozenset({"comani", "policies", "cli"})
+
+
+def _raised_by_own_code(exc: BaseException) -> bool:
+    """Whether the innermost Python frame of ``exc``'s traceback is in a CoMani package."""
+    tb = exc.__traceback__
+    if tb is None:
+        return False
+    while tb.tb_next is not None:
+        tb = tb.tb_next
+    module = str(tb.tb_frame.f_globals.get("__name__", ""))
+    return module.partition(".")[0] in _OWN_PACKAGES
+
+
+def is_user_error(exc: BaseException) -> bool:
+    """A mistake in what the user typed or pointed at (printed as one line), not a bug."""
+    if isinstance(exc, CoManiError):
+        return True
+    return isinstance(exc, _BUILTIN_USER_ERRORS) and _raised_by_own_code(exc)
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the CLI; errors become one line (``Error: ...``) and exit code 2."""
+    """Run the CLI; user errors become one line (``Error: ...``) and exit code 2, bugs raise.
+
+    COMANI_DEBUG=1 shows the traceback of user errors too."""
     try:
         result = app(args=argv, standalone_mode=False)
     except typer.Abort:
@@ -74,9 +103,9 @@ def main(argv: list[str] | None = None) -> int:
         message = exc.format_message().replace("Value error, ", "")
         typer.echo(f"Error: {message}{hint}", err=True)
         return exc.exit_code
-    except USER_ERRORS as exc:
-        if os.environ.get("COMANI_DEBUG"):
-            raise
+    except Exception as exc:
+        if not is_user_error(exc) or os.environ.get("COMANI_DEBUG"):
+            raise  # a bug: its traceback is what a report needs
         message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
         typer.echo(f"Error: {message}", err=True)
         return 2

@@ -5,26 +5,57 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Annotated
 
 import typer
 
+from cli.choices import CAMERA_NAMES, SUITE_NAMES
+from comani.errors import CoManiValueError
+
 
 def perception(
-    suite: str = typer.Option("mod", "--suite", "-s", help="mod, act or seq (seq: its Mod "
-                              "subtasks are what the experts run)."),
-    tasks: str | None = typer.Option(None, "--tasks", "-t", help="Paper indices, e.g. '0,4,8' "
-                                     "(default: all)."),
-    scenes: int = typer.Option(3, "--scenes", "-n", help="Expert episodes per task (initial "
-                               "states 0..n-1)."),
-    reset_scenes: int | None = typer.Option(None, "--reset-scenes", help="Initial states "
-                                            "measured at reset (default: all)."),
-    cameras: str | None = typer.Option(None, "--cameras", help="Camera settings, comma-"
-                                       "separated; '+' fuses views (front+wrist). Default: "
-                                       "shoulder, front, wrist and their fusions."),
-    image_size: int = typer.Option(128, "--image-size", help="Camera resolution (pixels)."),
-    sampling: str = typer.Option("area", "--sampling", help="How the 32 points are drawn from "
-                                 "the visible pixels: area (default), uniform or spread."),
-    out: Path | None = typer.Option(None, "--out", "-o", help="Also write the report as JSON."),
+    suite: Annotated[
+        str,
+        typer.Option(
+            "--suite",
+            "-s",
+            help=f"{SUITE_NAMES} (seq: its Mod subtasks are what the experts run).",
+        ),
+    ] = "mod",
+    tasks: Annotated[
+        str | None,
+        typer.Option("--tasks", "-t", help="Paper indices, e.g. '0,4,8' (default: all)."),
+    ] = None,
+    scenes: Annotated[
+        int,
+        typer.Option("--scenes", "-n", help="Expert episodes per task (initial states 0..n-1)."),
+    ] = 3,
+    reset_scenes: Annotated[
+        int | None,
+        typer.Option("--reset-scenes", help="Initial states measured at reset (default: all)."),
+    ] = None,
+    cameras: Annotated[
+        str | None,
+        typer.Option(
+            "--cameras",
+            help="Camera settings, comma-separated; '+' fuses views (front+wrist). Default: "
+            f"{CAMERA_NAMES} and their fusions.",
+        ),
+    ] = None,
+    image_size: Annotated[
+        int, typer.Option("--image-size", help="Camera resolution (pixels).")
+    ] = 128,
+    sampling: Annotated[
+        str,
+        typer.Option(
+            "--sampling",
+            help="How the 32 points are drawn from "
+            "the visible pixels: area (default), uniform or spread.",
+        ),
+    ] = "area",
+    out: Annotated[
+        Path | None, typer.Option("--out", "-o", help="Also write the report as JSON.")
+    ] = None,
 ) -> None:
     """Per entity, camera and phase: visible share, pixels, distinct points, centroid and
     extent error; at the close, how precisely the patient's points locate the grasp."""
@@ -37,23 +68,24 @@ def perception(
     from comani.tasks import Suite, parse_task_list
 
     if scenes < 1:
-        raise ValueError(f"--scenes must be at least 1, got {scenes}")
+        raise CoManiValueError(f"--scenes must be at least 1, got {scenes}")
     settings = (tuple(s.strip() for s in cameras.split(",") if s.strip()) if cameras is not None
                 else DEFAULT_SETTINGS)
     if not settings:
-        raise ValueError("--cameras names no setting; e.g. --cameras front,shoulder+front")
+        raise CoManiValueError("--cameras names no setting; e.g. --cameras front,shoulder+front")
     for setting in settings:
         unknown = [v for v in setting.split("+") if v not in KNOWN_VIEWS]
         if unknown:
-            raise ValueError(f"--cameras: unknown camera {unknown[0]!r} in {setting!r}; "
-                             f"choose from {', '.join(sorted(KNOWN_VIEWS))} ('+' fuses views)")
+            raise CoManiValueError(
+                f"--cameras: unknown camera {unknown[0]!r} in {setting!r}; "
+                f"choose from {', '.join(sorted(KNOWN_VIEWS))} ('+' fuses views)")
     if sampling not in SAMPLINGS:
-        raise ValueError(f"--sampling {sampling!r}: choose one of {', '.join(SAMPLINGS)}")
+        raise CoManiValueError(f"--sampling {sampling!r}: choose one of {', '.join(SAMPLINGS)}")
     suite_value = Suite.parse(suite)
     env_suite = Suite.MOD if suite_value is Suite.SEQ else suite_value
     chosen = parse_task_list(tasks, env_suite)
     if not chosen:
-        raise ValueError(f"--tasks {tasks!r} selects no {env_suite.title} task")
+        raise CoManiValueError(f"--tasks {tasks!r} selects no {env_suite.title} task")
     console = Console(width=150) if not Console().is_terminal else Console()
     with make_env(env_suite, image_size=image_size) as env:
         report = build_report(env, chosen, scenes, settings, reset_scenes=reset_scenes,
@@ -105,40 +137,62 @@ def _mm(value: float | None) -> str:
 
 
 def sweep(
-    policy: str = typer.Option(..., "--policy", "-p", help="As for `comani evaluate`."),
-    suite: str = typer.Option(..., "--suite", "-s", help="mod, act or seq."),
-    settings: str | None = typer.Option(None, "--settings", help="';'-separated --perception "
-                                        "settings (default: oracle; noisy:erode=1; "
-                                        "noisy:erode=2; noisy:erode=1,dropout=0.2,"
-                                        "jitter=0.005; delay:steps=5). oracle is added first "
-                                        "when missing: it is the paired reference."),
-    out: Path = typer.Option(..., "--out", "-o", help="Sweep directory: one run per setting, "
-                             "sweep.json and sweep.png. Rerunning resumes it."),
-    tasks: str | None = typer.Option(None, "--tasks", "-t", help="As for `comani evaluate`."),
-    trials: int | None = typer.Option(None, "--trials", "-n", help="Trials per task."),
-    checkpoint: str | None = typer.Option(None, "--checkpoint", "-c"),
-    variant: str | None = typer.Option(None, "--variant"),
-    switch: str = typer.Option("es", "--switch"),
-    workers: int = typer.Option(1, "--workers", "-w"),
-    seed: int = typer.Option(0, "--seed", help="The same for every setting: same initial "
-                             "states, same episode seeds."),
-    max_steps: int | None = typer.Option(None, "--max-steps"),
-    progress: bool = typer.Option(True, "--progress/--no-progress"),
-    env_factory: str | None = typer.Option(None, "--env-factory", hidden=True),
-    episode_fn: str | None = typer.Option(None, "--episode-fn", hidden=True),
+    *,
+    policy: Annotated[str, typer.Option("--policy", "-p", help="As for `comani evaluate`.")],
+    suite: Annotated[str, typer.Option("--suite", "-s", help=f"{SUITE_NAMES}.")],
+    settings: Annotated[
+        str | None,
+        typer.Option(
+            "--settings",
+            help="';'-separated --perception "
+            "settings (default: oracle; noisy:erode=1; "
+            "noisy:erode=2; noisy:erode=1,dropout=0.2,"
+            "jitter=0.005; delay:steps=5). oracle is added first "
+            "when missing: it is the paired reference.",
+        ),
+    ] = None,
+    out: Annotated[
+        Path,
+        typer.Option(
+            "--out",
+            "-o",
+            help="Sweep directory: one run per setting, "
+            "sweep.json and sweep.png. Rerunning resumes it.",
+        ),
+    ],
+    tasks: Annotated[
+        str | None, typer.Option("--tasks", "-t", help="As for `comani evaluate`.")
+    ] = None,
+    trials: Annotated[int | None, typer.Option("--trials", "-n", help="Trials per task.")] = None,
+    checkpoint: Annotated[str | None, typer.Option("--checkpoint", "-c")] = None,
+    variant: Annotated[str | None, typer.Option("--variant")] = None,
+    switch: Annotated[str, typer.Option("--switch")] = "es",
+    workers: Annotated[int, typer.Option("--workers", "-w")] = 1,
+    seed: Annotated[
+        int,
+        typer.Option(
+            "--seed", help="The same for every setting: same initial states, same episode seeds."
+        ),
+    ] = 0,
+    max_steps: Annotated[int | None, typer.Option("--max-steps")] = None,
+    progress: Annotated[bool, typer.Option("--progress/--no-progress")] = True,
+    env_factory: Annotated[str | None, typer.Option("--env-factory", hidden=True)] = None,
+    episode_fn: Annotated[str | None, typer.Option("--episode-fn", hidden=True)] = None,
 ) -> None:
     """Evaluate one policy under several --perception settings and plot SR/ACSR against the
     corruption level, with Wilson intervals and paired tests against the clean run."""
     from rich.console import Console
     from rich.table import Table
 
+    from cli.progress import evaluate_columns, rich_progress
     from comani.evaluation.sweep import DEFAULT_SWEEP
     from comani.evaluation.sweep import sweep as run_sweep
 
     chosen = [s.strip() for s in settings.split(";")] if settings else list(DEFAULT_SWEEP)
     rows = run_sweep(policy, suite, [s for s in chosen if s], out, tasks=tasks, trials=trials,
                      checkpoint=checkpoint, variant=variant, switch=switch, workers=workers,
-                     seed=seed, max_steps=max_steps, progress=progress,
+                     seed=seed, max_steps=max_steps,
+                     progress=rich_progress(evaluate_columns) if progress else False,
                      env_factory=env_factory, episode_fn=episode_fn)
     table = Table(title=f"sweep of {policy} on {suite} ({out})", title_justify="left")
     for column in ("setting", "metric", "rate", "95% CI", "n", "only clean / only this", "p"):

@@ -4,22 +4,36 @@ OOD, SR_k/PR, beside the paper's rows) and of training directories (loss and rat
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Annotated
 
 import typer
 
 
 def plot(
-    runs: list[Path] = typer.Argument(
-        ..., help="Run directories (episodes.jsonl) or, with --training, `comani train --out` "
-                  "directories (metrics.jsonl)."),
-    out: Path = typer.Option(Path("plots"), "--out", "-o", help="Folder for the figures."),
-    training: bool = typer.Option(False, "--training",
-                                  help="The arguments are training directories."),
-    paper: str = typer.Option(
-        "auto", "--paper",
-        help="The paper's rows to draw beside yours: 'auto' (GraphPoint and the methods your "
-             "runs evaluated), 'all', 'none', or methods such as 'GraphPoint,DP3'."),
-    formats: str = typer.Option("png,pdf", "--format", help="Comma list of png, pdf, svg."),
+    runs: Annotated[
+        list[Path],
+        typer.Argument(
+            help="Run directories (episodes.jsonl) or, with --training, `comani train --out` "
+            "directories (metrics.jsonl)."
+        ),
+    ],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for the figures.")] = Path(
+        "plots"
+    ),
+    training: Annotated[
+        bool, typer.Option("--training", help="The arguments are training directories.")
+    ] = False,
+    paper: Annotated[
+        str,
+        typer.Option(
+            "--paper",
+            help="The paper's rows to draw beside yours: 'auto' (GraphPoint and the methods your "
+            "runs evaluated), 'all', 'none', or methods such as 'GraphPoint,DP3'.",
+        ),
+    ] = "auto",
+    formats: Annotated[
+        str, typer.Option("--format", help="Comma list of png, pdf, svg.")
+    ] = "png,pdf",
 ) -> None:
     """Write PNG/PDF figures of runs (or training curves) into --out."""
     from comani import plots

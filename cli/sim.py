@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Annotated
 
 import typer
 
-from cli.tasks import SuiteChoice
+from cli.choices import SuiteChoice
 
 #: Colours (RGB) of the entity points drawn by ``comani render --points``.
 POINT_COLOURS = {
@@ -17,16 +18,27 @@ POINT_COLOURS = {
 
 
 def scenes(
-    suite: SuiteChoice = typer.Option(..., "--suite", "-s", help="Suite to generate states for."),
-    count: int = typer.Option(50, "--count", "-n", min=1, help="Number of initial states."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the placement sampler."),
-    out: Path | None = typer.Option(
-        None, "--out", help="Write here instead of comani/data/scenes/<suite>.json."),
-    goal_check: bool = typer.Option(
-        True, "--goal-check/--no-goal-check",
-        help="Reject states where a task goal already holds (needs comani.checkers)."),
-    check_only: bool = typer.Option(
-        False, "--check", help="Only re-validate the stored file; write nothing."),
+    suite: Annotated[
+        SuiteChoice, typer.Option("--suite", "-s", help="Suite to generate states for.")
+    ],
+    count: Annotated[
+        int, typer.Option("--count", "-n", min=1, help="Number of initial states.")
+    ] = 50,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the placement sampler.")] = 0,
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", help="Write here instead of comani/data/scenes/<suite>.json."),
+    ] = None,
+    goal_check: Annotated[
+        bool,
+        typer.Option(
+            "--goal-check/--no-goal-check",
+            help="Reject states where a task goal already holds (needs comani.checkers).",
+        ),
+    ] = True,
+    check_only: Annotated[
+        bool, typer.Option("--check", help="Only re-validate the stored file; write nothing.")
+    ] = False,
 ) -> None:
     """Generate, validate and store a suite's matched initial scenes (state k = same scene for
     every task of the suite)."""
@@ -34,7 +46,8 @@ def scenes(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
 
     from comani.sim import make_env
-    from comani.sim.scenes import generate_scene_set, load_scene_set, validate_scene_set
+    from comani.sim.scene_generation import generate_scene_set, validate_scene_set
+    from comani.sim.scene_sets import load_scene_set
 
     console = Console()
     env = make_env(suite.value)
@@ -70,19 +83,24 @@ def scenes(
 
 
 def render(
-    suite: SuiteChoice = typer.Option(..., "--suite", "-s"),
-    task: str = typer.Option("0", "--task", "-t", help="Paper index (Table I), or code:N."),
-    init: int = typer.Option(0, "--init", "-k", min=0, help="Initial state index."),
-    out: Path = typer.Option(Path("frame.png"), "--out", "-o", help="PNG file to write."),
-    size: int = typer.Option(512, "--size", help="Image width and height in pixels."),
-    points: bool = typer.Option(False, "--points", help="Overlay actor/patient/target points."),
+    suite: Annotated[SuiteChoice, typer.Option("--suite", "-s")],
+    task: Annotated[
+        str, typer.Option("--task", "-t", help="Paper index (Table I), or code:N.")
+    ] = "0",
+    init: Annotated[int, typer.Option("--init", "-k", min=0, help="Initial state index.")] = 0,
+    out: Annotated[Path, typer.Option("--out", "-o", help="PNG file to write.")] = Path(
+        "frame.png"
+    ),
+    size: Annotated[int, typer.Option("--size", help="Image width and height in pixels.")] = 512,
+    points: Annotated[
+        bool, typer.Option("--points", help="Overlay actor/patient/target points.")
+    ] = False,
 ) -> None:
     """Render the default camera for one task and initial state."""
     import cv2
     import numpy as np
 
     from comani.sim import make_env
-    from comani.sim.camera import camera_model
     from comani.tasks import parse_task_ref
 
     chosen = parse_task_ref(task, suite.value)
@@ -93,7 +111,7 @@ def render(
         if points:
             keys = frozenset(POINT_COLOURS)
             observed = env.observe(keys)
-            camera = camera_model(env, size, size)
+            camera = env.cameras.camera_model(size, size)
             for key, colour in POINT_COLOURS.items():
                 cloud = observed[key]
                 if not np.any(cloud):

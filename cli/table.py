@@ -5,8 +5,11 @@ from __future__ import annotations
 import io
 from enum import Enum
 from pathlib import Path
+from typing import Annotated
 
 import typer
+
+from cli.choices import SuiteChoice
 
 
 class ReferenceChoice(str, Enum):
@@ -24,33 +27,53 @@ class Sr3Choice(str, Enum):
     final_goals = "final-goals"
 
 
-class SuiteChoice(str, Enum):
-    mod = "mod"
-    act = "act"
-    seq = "seq"
-
-
 def table(
-    runs: list[Path] | None = typer.Argument(
-        None, help="Run directories (holding episodes.jsonl) or episodes.jsonl files."),
-    latex: bool = typer.Option(False, "--latex", help="Print LaTeX (a tabular) instead."),
-    reference: ReferenceChoice | None = typer.Option(
-        None, "--reference",
-        help="Add the paper's published rows: 'paper' (Tables II-IV) or 'paper-ablation' "
-             "(Table V, Mod)."),
-    metric: MetricChoice | None = typer.Option(
-        None, "--metric", help="Mod/Act metric (default: SR for Mod, ACSR for Act)."),
-    sr3: Sr3Choice = typer.Option(
-        Sr3Choice.ordered_prefix, "--sr3",
-        help="Seq SR_3: first 3 subtasks in order, or all goals true at the end."),
-    suite: list[SuiteChoice] | None = typer.Option(
-        None, "--suite", "-s", help="Only these suites (needed with --reference and no RUN)."),
-    out: Path | None = typer.Option(
-        None, "--out", "-o",
-        help="Write to FILE: .csv = per-task metrics, .tex or --latex = LaTeX, else text."),
-    compare: bool = typer.Option(
-        False, "--compare",
-        help="Paired exact McNemar test of each run against the first (same initial states)."),
+    runs: Annotated[
+        list[Path] | None,
+        typer.Argument(help="Run directories (holding episodes.jsonl) or episodes.jsonl files."),
+    ] = None,
+    latex: Annotated[
+        bool, typer.Option("--latex", help="Print LaTeX (a tabular) instead.")
+    ] = False,
+    reference: Annotated[
+        ReferenceChoice | None,
+        typer.Option(
+            "--reference",
+            help="Add the paper's published rows: 'paper' (Tables II-IV) or 'paper-ablation' "
+            "(Table V, Mod).",
+        ),
+    ] = None,
+    metric: Annotated[
+        MetricChoice | None,
+        typer.Option("--metric", help="Mod/Act metric (default: SR for Mod, ACSR for Act)."),
+    ] = None,
+    sr3: Annotated[
+        Sr3Choice,
+        typer.Option(
+            "--sr3", help="Seq SR_3: first 3 subtasks in order, or all goals true at the end."
+        ),
+    ] = Sr3Choice.ordered_prefix,
+    suite: Annotated[
+        list[SuiteChoice] | None,
+        typer.Option(
+            "--suite", "-s", help="Only these suites (needed with --reference and no RUN)."
+        ),
+    ] = None,
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            "--out",
+            "-o",
+            help="Write to FILE: .csv = per-task metrics, .tex or --latex = LaTeX, else text.",
+        ),
+    ] = None,
+    compare: Annotated[
+        bool,
+        typer.Option(
+            "--compare",
+            help="Paired exact McNemar test of each run against the first (same initial states).",
+        ),
+    ] = False,
 ) -> None:
     """Tabulate SR / ACSR / SR_k / PR per task (paper indices), with ID/OOD means."""
     from rich.console import Console

@@ -3,28 +3,22 @@
 from __future__ import annotations
 
 import json
-from enum import Enum
+from typing import Annotated
 
 import typer
 
+from cli.choices import SplitChoice, SuiteChoice
 from comani.tasks import Split, Suite, suite_tasks
 
 
-class SuiteChoice(str, Enum):
-    mod = "mod"
-    act = "act"
-    seq = "seq"
-
-
-class SplitChoice(str, Enum):
-    id = "id"
-    ood = "ood"
-
-
 def tasks(
-    suite: SuiteChoice | None = typer.Option(None, "--suite", "-s", help="Only this suite."),
-    split: SplitChoice | None = typer.Option(None, "--split", help="Only ID or OOD tasks."),
-    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
+    suite: Annotated[
+        SuiteChoice | None, typer.Option("--suite", "-s", help="Only this suite.")
+    ] = None,
+    split: Annotated[
+        SplitChoice | None, typer.Option("--split", help="Only ID or OOD tasks.")
+    ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
 ) -> None:
     """List CoMani tasks with their paper index (Table I), code ID, split and subtask graph."""
     suites = [Suite(suite.value)] if suite else list(Suite)

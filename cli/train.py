@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
+from typing import Annotated
 
 import typer
 
-from policies.registry import TRAINERS
+from comani.policy_registry import TRAINERS
 
 #: ``--time-limit`` units.
 _SECONDS_PER = {"s": 1, "m": 60, "h": 3600}
@@ -23,43 +24,105 @@ def parse_duration(text: str) -> float:
 
 
 def train(
-    policy: str = typer.Option(..., "--policy", "-p",
-                               help=", ".join(TRAINERS) + ", or module:function"),
-    data: list[Path] = typer.Option(..., "--data", "-d", help="Dataset HDF5 file(s) from "
-                                    "`comani generate`, or packs from `comani dataset pack`.",
-                                    exists=True, dir_okay=False),
-    config: str = typer.Option("small", "--config", "-c", help="tiny (tests), small (2-core CPU, "
-                               "about an hour) or paper (GPU: batch 64, 30k steps)."),
-    steps: int | None = typer.Option(None, "--steps", min=1,
-                                     help="Override the config's step count."),
-    out: Path = typer.Option(Path("runs/train"), "--out", "-o", help="Checkpoint directory."),
-    variant: str | None = typer.Option(None, "--variant", help="Ablation variant (GraphPoint)."),
-    action_space: str | None = typer.Option(
-        None, "--action-space", help="Baselines: absolute or delta actions (default: what the "
-        "paper ran each with, docs/baselines.md)."),
-    resume: bool = typer.Option(True, "--resume/--no-resume", help="Continue from the latest "
-                                "checkpoint in --out."),
-    init_from: Path | None = typer.Option(
-        None, "--init-from", exists=True, help="Warm-start a new run from this checkpoint (same "
-        "policy and config; any data): train longer or fine-tune on more suites."),
-    device: str = typer.Option("auto", "--device", help="auto (CUDA when available), cpu, cuda "
-                               "or cuda:N. A run may resume on another device."),
-    precision: str = typer.Option("auto", "--precision", help="auto (bfloat16 autocast on CUDA, "
-                                  "float32 on the CPU), float32 or bfloat16."),
-    time_limit: str | None = typer.Option(
-        None, "--time-limit", help="Stop before this much wall clock (8m, 90s, 1.5h) with a "
-        "checkpoint; rerun the same command to continue."),
-    export: Path | None = typer.Option(
-        None, "--export", help="Also write inference weights here (float16, split into files "
-        "of at most 16 MiB), from the last checkpoint."),
-    workers: int = typer.Option(0, "--workers", min=0, help="Data-loading processes (0: in "
-                                "the training process; a GPU needs a few to stay busy)."),
+    policy: Annotated[
+        str, typer.Option("--policy", "-p", help=", ".join(TRAINERS) + ", or module:function")
+    ],
+    data: Annotated[
+        list[Path],
+        typer.Option(
+            "--data",
+            "-d",
+            help="Dataset HDF5 file(s) from "
+            "`comani generate`, or packs from `comani dataset pack`.",
+            exists=True,
+            dir_okay=False,
+        ),
+    ],
+    config: Annotated[
+        str,
+        typer.Option(
+            "--config",
+            "-c",
+            help="tiny (tests), small (2-core CPU, "
+            "about an hour) or paper (GPU: batch 64, 30k steps).",
+        ),
+    ] = "small",
+    steps: Annotated[
+        int | None, typer.Option("--steps", min=1, help="Override the config's step count.")
+    ] = None,
+    out: Annotated[Path, typer.Option("--out", "-o", help="Checkpoint directory.")] = Path(
+        "runs/train"
+    ),
+    variant: Annotated[
+        str | None, typer.Option("--variant", help="Ablation variant (GraphPoint).")
+    ] = None,
+    action_space: Annotated[
+        str | None,
+        typer.Option(
+            "--action-space",
+            help="Baselines: absolute or delta actions (default: what the "
+            "paper ran each with, docs/baselines.md).",
+        ),
+    ] = None,
+    resume: Annotated[
+        bool,
+        typer.Option("--resume/--no-resume", help="Continue from the latest checkpoint in --out."),
+    ] = True,
+    init_from: Annotated[
+        Path | None,
+        typer.Option(
+            "--init-from",
+            exists=True,
+            help="Warm-start a new run from this checkpoint (same "
+            "policy and config; any data): train longer or fine-tune on more suites.",
+        ),
+    ] = None,
+    device: Annotated[
+        str,
+        typer.Option(
+            "--device",
+            help="auto (CUDA when available), cpu, cuda "
+            "or cuda:N. A run may resume on another device.",
+        ),
+    ] = "auto",
+    precision: Annotated[
+        str,
+        typer.Option(
+            "--precision",
+            help="auto (bfloat16 autocast on CUDA, float32 on the CPU), float32 or bfloat16.",
+        ),
+    ] = "auto",
+    time_limit: Annotated[
+        str | None,
+        typer.Option(
+            "--time-limit",
+            help="Stop before this much wall clock (8m, 90s, 1.5h) with a "
+            "checkpoint; rerun the same command to continue.",
+        ),
+    ] = None,
+    export: Annotated[
+        Path | None,
+        typer.Option(
+            "--export",
+            help="Also write inference weights here (float16, split into files "
+            "of at most 16 MiB), from the last checkpoint.",
+        ),
+    ] = None,
+    workers: Annotated[
+        int,
+        typer.Option(
+            "--workers",
+            min=0,
+            help="Data-loading processes (0: in "
+            "the training process; a GPU needs a few to stay busy).",
+        ),
+    ] = 0,
 ) -> None:
     """Train a policy; checkpoints carry their config and the dataset hash, and training resumes."""
+    from comani.policy_registry import get_trainer
     from policies.common.dataset import check_readable
     from policies.common.provenance import training_leakage_warnings
     from policies.common.runtime import resolve_device, resolve_precision
-    from policies.registry import get_trainer
 
     limit_s = parse_duration(time_limit) if time_limit is not None else None
     resolved = resolve_device(device)  # bad or unavailable devices fail before any data loads
@@ -82,10 +145,16 @@ def train(
         options["time_limit_s"] = limit_s
     if action_space is not None:
         options["action_space"] = action_space
-    checkpoint = trainer(
-        data=list(data), config=config, steps=steps, out_dir=out, resume=resume, variant=variant,
-        device=resolved, precision=precision, **options,
-    )
+    from rich.console import Console
+
+    from cli.progress import rich_progress, train_columns
+    from comani.progress import use_progress
+
+    with use_progress(rich_progress(train_columns, Console(stderr=True))):
+        checkpoint = trainer(
+            data=list(data), config=config, steps=steps, out_dir=out, resume=resume,
+            variant=variant, device=resolved, precision=precision, **options,
+        )
     typer.echo(f"checkpoint: {checkpoint}")
     if export is not None:
         _export(checkpoint, export, half=True)
@@ -107,11 +176,17 @@ def _check_action_space(policy: str, action_space: str) -> None:
 
 
 def export_checkpoint(
-    source: Path = typer.Argument(..., help="A training checkpoint (or its run directory)."),
-    target: Path = typer.Argument(..., help="Where to write the inference-only copy."),
-    full_precision: bool = typer.Option(False, "--fp32", help="Keep float32 weights."),
-    max_part_mib: float = typer.Option(16.0, "--max-part-mib", min=0.01, help="Split the "
-                                       "weights into files of at most this many MiB."),
+    source: Annotated[Path, typer.Argument(help="A training checkpoint (or its run directory).")],
+    target: Annotated[Path, typer.Argument(help="Where to write the inference-only copy.")],
+    full_precision: Annotated[bool, typer.Option("--fp32", help="Keep float32 weights.")] = False,
+    max_part_mib: Annotated[
+        float,
+        typer.Option(
+            "--max-part-mib",
+            min=0.01,
+            help="Split the weights into files of at most this many MiB.",
+        ),
+    ] = 16.0,
 ) -> None:
     """Strip optimiser state (and halve the weights) so a checkpoint is small enough to ship."""
     _export(source, target, half=not full_precision, max_part_mib=max_part_mib)

@@ -46,6 +46,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from comani.errors import CoManiError
 from comani.tasks.registry import Subtask
 
 ACTION_DIM = 7
@@ -78,7 +79,7 @@ class Policy(Protocol):
         """Return ``{"actions": (H, 7) array}`` and optionally ``"progress"`` in [0, 1]."""
 
 
-class PolicyOutputError(ValueError):
+class PolicyOutputError(CoManiError, ValueError):
     """A policy returned something the evaluator cannot execute (NaN, wrong shape, ...)."""
 
 

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from comani.errors import CoManiError
 from comani.sim.state import EntityGeometry, WorldState
 from comani.tasks import Entity, Task
 
@@ -37,7 +38,7 @@ POINT_COLORS = {"actor": (230, 60, 60), "patient": (60, 120, 230), "target": (60
 PredicateFn = Callable[[WorldState], Mapping[str, bool]]
 
 
-class ReplayError(ValueError):
+class ReplayError(CoManiError, ValueError):
     """A replay cannot be found, read or exported."""
 
 

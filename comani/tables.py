@@ -198,7 +198,7 @@ def _leaked_cells(part: pd.DataFrame, columns: Sequence[Column]) -> set[int | st
     if not tasks:
         return set()
     suite = Suite(part["suite"].iloc[0])
-    groups = metrics._groups(suite)
+    groups = metrics.aggregate_groups(suite)
     means = {c.aggregate for c in columns if c.aggregate and
              tasks & {t.paper_index.value for t in groups.get(c.aggregate, ())}}
     return tasks | {str(m) for m in means}
@@ -316,7 +316,7 @@ def _reference_rows(reference: str, suite: Suite, columns: Sequence[Column], not
     if any(UNSTATED_SWITCH in row.label for row in rows):
         notes.append(f"{UNSTATED_SWITCH}: the paper does not say whether this row ended its "
                      "episodes on the environment's goal (ES) or on predicted progress (SS); "
-                     "results/reference/README.md has the evidence per row.")
+                     "comani/data/reference/README.md has the evidence per row.")
     return rows
 
 

@@ -37,6 +37,7 @@ from urllib.parse import urlparse
 
 import numpy as np
 
+from comani.errors import CoManiError
 from comani.evaluation.errors import InfrastructureError
 from comani.protocol import Policy
 from comani.tasks import Action, Entity, Modifier, PaperIndex, Subtask, Suite
@@ -48,7 +49,7 @@ MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 VARIANTS = ("comani", "openpi")
 
 
-class RemotePolicyError(RuntimeError):
+class RemotePolicyError(CoManiError, RuntimeError):
     """The policy server could not be reached, or it failed to answer a request."""
 
 
@@ -56,7 +57,7 @@ class RemoteConnectionError(RemotePolicyError, InfrastructureError):
     """No answer: the server is unreachable, the connection was lost, or a reply timed out."""
 
 
-class ServeError(ValueError):
+class ServeError(CoManiError, ValueError):
     """``comani serve`` cannot start (the port is taken, the policy cannot be built)."""
 
 

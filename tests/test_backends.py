@@ -2,32 +2,29 @@
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
-from typing import Any
 
 import pytest
 
+from comani.episode_records import EpisodeRecord
 from comani.evaluation.records import EPISODES_FILE, compare_runs, read_episodes
+from comani.metrics import synthetic_episode, write_run
+from comani.tasks import CodeId, Suite, get_task
 from tests.test_runner import FAKE_POLICY, REPO, run_fake
 
 # ------------------------------------------------------------------------------ compare_runs
 
 
-def write_run(out: Path, records: list[dict[str, Any]]) -> Path:
-    out.mkdir(parents=True, exist_ok=True)
-    (out / EPISODES_FILE).write_text("".join(json.dumps(r) + "\n" for r in records))
-    return out
-
-
-def record(init: int, success: bool = True, wall_time: float = 1.0) -> dict[str, Any]:
-    return {"suite": "mod", "code_id": 1, "init_index": init, "switch": "es",
-            "wall_time": wall_time, "result": {"success": success, "wall_time": wall_time}}
+def record(init: int, success: bool = True, wall_time: float = 1.0) -> EpisodeRecord:
+    made = synthetic_episode(get_task(Suite.MOD, CodeId(Suite.MOD, 1)), init, success=success)
+    made.result["wall_time"] = wall_time
+    return replace(made, wall_time=wall_time)
 
 
 def test_compare_runs_ignores_order_and_timings(tmp_path: Path) -> None:

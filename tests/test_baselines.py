@@ -13,8 +13,9 @@ import pytest
 import torch
 from torch.utils.data import default_collate
 
+from comani.datagen.hdf5 import DemoMeta
 from comani.protocol import Policy, validate_output
-from comani.sim.keypoints import gripper_keypoints
+from comani.sim.gripper_keypoints import gripper_keypoints
 from comani.sim.rotations import quat_to_matrix
 from comani.tasks import PaperIndex, Suite, get_task
 from policies.baselines.base import (
@@ -60,11 +61,8 @@ def _write_dataset(path: Path, demos: int = 2, length: int = T, image: int = 32,
             group = data.create_group(f"demo_{i}")
             group.attrs["num_samples"] = length
             group.attrs["model_file"] = "<mujoco/>"
-            group.attrs["comani"] = json.dumps({
-                "suite": "mod", "paper_index": task.paper_index.value,
-                "code_id": task.code_id.value, "instruction": task.instruction,
-                "subtask": task.subtasks[0].to_dict(), "init_index": i, "source_demo": 0,
-                "subtask_boundaries": [0], "seed": i})
+            group.attrs["comani"] = DemoMeta.for_task(
+                task, init_index=i, source_demo=None, subtask_boundaries=[0], seed=i).to_json()
             s = np.linspace(0, 1, length)[:, None]
             pos = np.array([0.5, 0.0, 1.0]) + s * np.array([0.1, -0.1 * (i + 1), -0.1])
             axis_angle = np.array([np.pi * 0.9, 0.1, 0.0]) + s * 0.1
@@ -271,7 +269,7 @@ def test_unknown_options_and_variants_are_refused(dataset_path: Path, tmp_path: 
 def test_point_policy_tracks_decode_to_the_commanded_actions(dataset_path: Path) -> None:
     """Point Policy learns the keypoints of the commanded poses: their rigid fit is the dataset's
     action, even where the command leads the observed TCP (as the OSC's targets do)."""
-    from policies.common.keypoints import keypoints_to_poses
+    from policies.common.keypoint_actions import keypoints_to_poses
 
     model, batch = _model_and_batch("point_policy", dataset_path)
     batch["future"]["actions"][..., :3] += torch.tensor([0.03, -0.02, 0.01])  # a lead

@@ -127,3 +127,160 @@ def test_importing_comani_picks_headless_rendering_unless_told(given, expected):
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                          check=True).stdout.strip()
     assert out == expected
+
+
+def _app_raising(monkeypatch, make_error):
+    """``main`` runs the Typer app; swap it for one whose only command raises ``make_error()``."""
+    import typer
+
+    import cli.main
+
+    app = typer.Typer(pretty_exceptions_enable=False)
+
+    @app.command()
+    def fail() -> None:
+        raise make_error()
+
+    @app.command()
+    def other() -> None:  # two commands, so the command name is part of the argv
+        pass
+
+    monkeypatch.setattr(cli.main, "app", app)
+    monkeypatch.delenv("COMANI_DEBUG", raising=False)
+
+
+def test_comani_errors_are_one_line_even_when_not_value_errors(capsys, monkeypatch):
+    from comani.datagen.generate import GenerationError
+
+    _app_raising(monkeypatch, lambda: GenerationError("the run is locked; pass --fresh"))
+    code, _, err = run(capsys, "fail")
+    assert code == 2 and err == "Error: the run is locked; pass --fresh\n"
+
+
+def test_a_library_bug_keeps_its_traceback(capsys, monkeypatch):
+    """A ValueError from numpy is a bug, not a user mistake: it is raised, not one-lined."""
+    import numpy as np
+
+    _app_raising(monkeypatch, lambda: np.reshape(np.zeros(3), (2, 2)))
+    with pytest.raises(ValueError, match="reshape"):
+        main(["fail"])
+
+
+def test_a_bare_value_error_raised_by_comani_code_is_still_one_line(capsys, monkeypatch):
+    """Until every such raise is a CoManiError subclass, CoMani's own ``raise ValueError`` for
+    a user mistake stays one line (here: a task number of another suite)."""
+    from comani.tasks import PaperIndex, Suite, get_task
+
+    _app_raising(monkeypatch, lambda: get_task(Suite.MOD, PaperIndex(Suite.ACT, 1)))
+    code, _, err = run(capsys, "fail")
+    assert code == 2 and err.startswith("Error: ") and "belongs to suite act" in err
+
+
+def test_comani_debug_shows_the_traceback_of_user_errors(monkeypatch):
+    from comani.tasks import UnknownTaskError
+
+    _app_raising(monkeypatch, lambda: UnknownTaskError("no task 99"))
+    monkeypatch.setenv("COMANI_DEBUG", "1")
+    with pytest.raises(UnknownTaskError):
+        main(["fail"])
+
+
+def test_user_facing_error_classes_derive_from_comani_error():
+    from comani.datagen.generate import GenerationError
+    from comani.datagen.hdf5 import DatasetError
+    from comani.errors import CoManiError
+    from comani.evaluation.worker import EvaluationError
+    from comani.protocol import PolicyOutputError
+    from comani.replay import ReplayError
+    from comani.sim.assets import AssetsMissingError
+    from comani.sim.perception_spec import PerceptionSpecError
+    from comani.sim.scene_sets import SceneFileError
+    from comani.tasks import InstructionParseError, UnknownTaskError
+    from comani.tasks.leakage import LeakageError
+    from policies.common.dataset import DatasetFormatError
+    from policies.common.training import (
+        CheckpointMismatchError,
+        CheckpointReadError,
+        TrainingDivergedError,
+    )
+    from policies.remote import RemotePolicyError, ServeError
+
+    classes = (GenerationError, DatasetError, EvaluationError, PolicyOutputError, ReplayError,
+               AssetsMissingError, PerceptionSpecError, SceneFileError, InstructionParseError,
+               UnknownTaskError, LeakageError, DatasetFormatError, CheckpointMismatchError,
+               CheckpointReadError, TrainingDivergedError, RemotePolicyError, ServeError)
+    assert [c.__name__ for c in classes if not issubclass(c, CoManiError)] == []
+    # The builtin bases callers catch are kept.
+    assert issubclass(DatasetError, ValueError) and issubclass(UnknownTaskError, KeyError)
+    assert issubclass(SceneFileError, RuntimeError)
+    assert str(UnknownTaskError("no task 99")) == "no task 99"  # not KeyError's quoted repr
+
+
+def _option_help(command: str, option: str) -> str:
+    """The help text of ``option`` of ``comani <command>`` (a space separates subcommands)."""
+    from typer.main import get_command
+
+    import cli.main
+
+    click_command = get_command(cli.main.app)
+    for name in command.split():
+        click_command = click_command.commands[name]
+    (param,) = [p for p in click_command.params if option in p.opts]
+    return param.help or ""
+
+
+def test_suite_choices_and_help_come_from_the_vocabulary():
+    from typing import get_args
+
+    from typer.main import get_command
+
+    import cli.main
+    from cli.choices import SuiteChoice
+    from comani.tasks import Suite
+
+    def types_in(annotation) -> set:
+        return {annotation, *(t for arg in get_args(annotation) for t in types_in(arg))}
+
+    assert [member.value for member in SuiteChoice] == [suite.value for suite in Suite]
+    for command in ("tasks", "generate", "scenes", "render", "table"):  # one choice type
+        (param,) = [p for p in get_command(cli.main.app).commands[command].params
+                    if "--suite" in p.opts]
+        assert SuiteChoice in types_in(param.type_descriptor.annotation), command
+    for command in ("evaluate", "sweep", "perception"):
+        assert _option_help(command, "--suite").startswith("mod, act or seq"), command
+
+
+def test_help_texts_name_what_the_registries_hold():
+    """Names that live in modules too heavy to import for ``--help`` are written out in the
+    commands; this keeps those texts in step with their registries."""
+    import importlib
+
+    from comani.datagen.hdf5 import OPTIONAL_OBS
+    from comani.evaluation.backends import BACKENDS
+    from comani.evaluation.runner import RECORD_MODES, SWITCHES
+    from comani.evaluation.sweep import DEFAULT_SWEEP
+    from comani.policy_registry import TRAINERS
+    from comani.sim.perception import SAMPLINGS
+    from comani.sim.perception_spec import CAMERA_ALIASES
+
+    expected = {
+        ("evaluate", "--record"): RECORD_MODES,
+        ("evaluate", "--switch"): SWITCHES,
+        ("evaluate", "--backend"): BACKENDS,
+        ("evaluate", "--perception"): CAMERA_ALIASES,
+        ("sweep", "--settings"): DEFAULT_SWEEP,
+        ("perception", "--sampling"): SAMPLINGS,
+        ("perception", "--cameras"): CAMERA_ALIASES,
+        ("generate", "--obs"): OPTIONAL_OBS,
+        ("dataset add-obs", "--obs"): OPTIONAL_OBS,
+    }
+    configs = None  # the configs every trainer has
+    for target in TRAINERS.values():
+        package = importlib.import_module(target.partition(":")[0].removesuffix(".training"))
+        names = set(package.PRESETS)
+        configs = names if configs is None else configs & names
+    expected[("train", "--config")] = tuple(sorted(configs))
+    for (command, option), names in expected.items():
+        text = _option_help(command, option)
+        missing = [name for name in names if name not in text]
+        assert not missing, f"comani {command} {option} help lacks {missing}: {text!r}"

@@ -294,7 +294,7 @@ def test_sources_with_different_segment_counts_are_refused():
 def test_expert_phases_merge_into_object_centric_segments():
     from types import SimpleNamespace
 
-    from comani.datagen.experts import active_length, expert_segments
+    from comani.datagen.source_demos import active_length, expert_segments
 
     def phase(name, ref, a, b):
         return SimpleNamespace(name=name, relative_to=ref, start=a, end=b)
@@ -485,7 +485,7 @@ def test_generate_one_demo_on_the_simulator_and_replay_it(tmp_path):
         segments = demo.meta["mimicgen"]["segments"]
         assert [s["reference"] for s in segments] == ["bowl", "plate"]
         try:
-            from comani.sim.scenes import load_scene_set
+            from comani.sim.scene_sets import load_scene_set
 
             eval_states = load_scene_set(Suite.MOD).states
         except Exception:  # no evaluation scene file yet

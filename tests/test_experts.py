@@ -8,26 +8,32 @@ from scipy.spatial.transform import Rotation
 
 from comani.checkers.predicates import box_corners
 from comani.checkers.thresholds import THRESHOLDS
-from comani.experts import ENTITY_BOXES, make_policy
-from comani.experts.motion import TOP_DOWN, release_and_lift, top_down
-from comani.experts.scripted import (
+from comani.experts import ENTITY_BOXES, ScriptedExpert, make_policy
+from comani.experts.grasps import (
     GRASPS,
+    RIM_GRASP_SIDE,
+    WRIST_REPLAN_ANGLE,
+    footprint_clearance,
+    grasp_pose,
+    grip_heading,
+    predicted_wrist_angle,
+)
+from comani.experts.motion import TOP_DOWN, release_and_lift, top_down
+from comani.experts.sweep_paths import (
     PUSH_MARGIN,
     PUSH_RADIUS,
-    RIM_GRASP_SIDE,
     SWEEP_GOAL_MARGIN,
-    ScriptedExpert,
-    _clearance,
-    _grip_heading,
-    _is_clear_line,
-    _nearest_right_of_spot,
-    _push_path,
+    is_clear_line,
+    nearest_right_of_spot,
+    push_path,
 )
 from comani.protocol import validate_output
 from comani.sim.state import Pose
 from comani.tasks import Entity, Suite, parse_task_ref
 
 UPRIGHT = np.array([1.0, 0.0, 0.0, 0.0])
+#: The arm's home joint angles (comani.sim.env.HOME_JOINTS): the wrist at pi/4.
+HOME_WRIST_JOINTS = np.array([0.0, -0.7, 0.0, -2.6, 0.0, 1.9, np.pi / 4])
 
 
 def test_make_policy_rejects_what_it_cannot_use() -> None:
@@ -40,7 +46,7 @@ def test_make_policy_rejects_what_it_cannot_use() -> None:
 
 def test_grip_heading_opens_the_fingers_along_the_axis() -> None:
     for axis in (np.array([1.0, 0.0]), np.array([0.6, 0.8]), np.array([0.0, -1.0])):
-        heading = _grip_heading(axis, reference=0.3)
+        heading = grip_heading(axis, reference=0.3)
         opening = top_down(heading).as_matrix()[:2, 1]  # TCP y = finger-opening axis
         assert abs(float(opening @ axis)) == pytest.approx(1.0, abs=1e-9)
         assert abs(heading - 0.3) <= np.pi / 2 + 1e-9  # the nearer of the two symmetric ones
@@ -55,8 +61,9 @@ def test_bowl_grasp_pinches_the_rim_facet_facing_away_squarely(bowl_yaw: float) 
     bowl = np.array([0.05, -0.1, 0.82])
     quat = Rotation.from_euler("z", bowl_yaw).as_quat(scalar_first=True)
     obs = {"object_names": [Entity.BOWL.value], "object_poses": [[*bowl, *quat]],
-           "eef_pos": np.array([0.0, 0.0, 1.0]), "eef_quat": TOP_DOWN.as_quat(scalar_first=True)}
-    point, heading = ScriptedExpert()._grasp_pose(obs, Entity.BOWL)
+           "eef_pos": np.array([0.0, 0.0, 1.0]), "eef_quat": TOP_DOWN.as_quat(scalar_first=True),
+           "joint_pos": HOME_WRIST_JOINTS}
+    point, heading = grasp_pose(obs, Entity.BOWL)
     radial = point[:2] - bowl[:2]
     assert np.linalg.norm(radial) == pytest.approx(spec.rim_radius)
     assert point[2] == pytest.approx(bowl[2] + spec.height)
@@ -83,12 +90,12 @@ def test_push_path_goes_around_an_obstacle() -> None:
     poses = {e: Pose(np.array([5.0, 5.0, 0.8]), UPRIGHT) for e in ENTITY_BOXES}  # far away
     poses[Entity.STOVE_KNOB] = Pose(np.array([0.0, 0.0, 0.8]), UPRIGHT)  # in the way
     start, goal = np.array([-0.0, 0.25]), np.array([0.0, -0.25])
-    path = _push_path(start, goal, poses, Entity.BOWL)
+    path = push_path(start, goal, poses, Entity.BOWL)
     assert len(path) >= 2 and np.allclose(path[-1], goal)
     points = np.concatenate([np.linspace(a, b, 50) for a, b in zip([start, *path[:-1]], path,
                                                                    strict=True)])
     knob = poses[Entity.STOVE_KNOB]
-    assert min(_clearance(p, knob, ENTITY_BOXES[Entity.STOVE_KNOB]) for p in points) > 0.05
+    assert min(footprint_clearance(p, knob, ENTITY_BOXES[Entity.STOVE_KNOB]) for p in points) > 0.05
 
 
 def _poses_far_except(**placed: tuple[float, float]) -> dict[Entity, Pose]:
@@ -101,13 +108,13 @@ def _poses_far_except(**placed: tuple[float, float]) -> dict[Entity, Pose]:
 
 def test_sweep_goal_is_the_nearest_spot_the_checker_accepts() -> None:
     poses = _poses_far_except(plate=(0.03, -0.31), bowl=(-0.24, -0.40))
-    spot = _nearest_right_of_spot(poses, Entity.BOWL, Entity.PLATE)
+    spot = nearest_right_of_spot(poses, Entity.BOWL, Entity.PLATE)
     corners = box_corners(poses[Entity.PLATE], ENTITY_BOXES[Entity.PLATE])
     beyond = corners[:, 1].min() - spot[1]
     assert THRESHOLDS.right_min_margin + SWEEP_GOAL_MARGIN - 1e-9 <= beyond
     assert beyond <= THRESHOLDS.right_max_distance - SWEEP_GOAL_MARGIN + 1e-9
     assert corners[:, 0].min() - THRESHOLDS.right_x_slack + SWEEP_GOAL_MARGIN - 1e-9 <= spot[0]
-    assert _clearance(spot, poses[Entity.PLATE], ENTITY_BOXES[Entity.PLATE]) >= (
+    assert footprint_clearance(spot, poses[Entity.PLATE], ENTITY_BOXES[Entity.PLATE]) >= (
         PUSH_RADIUS[Entity.BOWL] + PUSH_MARGIN)
     # nearer the bowl than the middle of the plate's right lane (a put's spot)
     lane_middle = np.array([0.03, corners[:, 1].min() - 0.1])
@@ -117,16 +124,17 @@ def test_sweep_goal_is_the_nearest_spot_the_checker_accepts() -> None:
 
 def test_sweep_goal_prefers_a_spot_reachable_in_one_straight_push() -> None:
     free = _poses_far_except(plate=(0.03, -0.31), bowl=(-0.24, -0.40))
-    nearest = _nearest_right_of_spot(free, Entity.BOWL, Entity.PLATE)
+    nearest = nearest_right_of_spot(free, Entity.BOWL, Entity.PLATE)
     # the cream cheese beside the straight line to that spot: the goal moves to one in clear view
     poses = _poses_far_except(plate=(0.03, -0.31), bowl=(-0.24, -0.40),
                               cream_cheese=(-0.10, -0.52))
-    spot = _nearest_right_of_spot(poses, Entity.BOWL, Entity.PLATE)
+    spot = nearest_right_of_spot(poses, Entity.BOWL, Entity.PLATE)
     start = poses[Entity.BOWL].pos[:2]
     others = [e for e in ENTITY_BOXES if e is not Entity.BOWL]
-    assert not _is_clear_line(start, nearest, poses, Entity.BOWL, others, ends=(start, nearest))
-    assert _is_clear_line(start, spot, poses, Entity.BOWL, others, ends=(start, spot))
-    assert _clearance(spot, poses[Entity.CREAM_CHEESE], ENTITY_BOXES[Entity.CREAM_CHEESE]) >= (
+    assert not is_clear_line(start, nearest, poses, Entity.BOWL, others, ends=(start, nearest))
+    assert is_clear_line(start, spot, poses, Entity.BOWL, others, ends=(start, spot))
+    cheese = Entity.CREAM_CHEESE
+    assert footprint_clearance(spot, poses[cheese], ENTITY_BOXES[cheese]) >= (
         PUSH_RADIUS[Entity.BOWL] + PUSH_MARGIN)
 
 
@@ -280,3 +288,56 @@ def test_a_low_start_rises_before_approaching() -> None:
     assert rise is not None and np.allclose(rise, [0.2, -0.15, bottom + APPROACH_FROM_HEIGHT])
     assert ScriptedExpert()._rise_before_approach(obs([0.2, -0.15, 1.3]),
                                                   Entity.WINE_BOTTLE) is None
+
+
+def _bottle_obs(eef: list[float], yaw: float, wrist: float,
+                bottle: tuple[float, float] = (-0.218, -0.36)) -> dict:
+    """A wine bottle standing at ``bottle`` and the TCP top-down at ``yaw`` over ``eef`` with
+    the wrist joint at ``wrist``."""
+    joints = HOME_WRIST_JOINTS.copy()
+    joints[6] = wrist
+    return {"object_names": [Entity.WINE_BOTTLE.value],
+            "object_poses": [[*bottle, 0.8, *UPRIGHT]], "eef_pos": np.array(eef),
+            "eef_quat": top_down(yaw).as_quat(scalar_first=True), "joint_pos": joints}
+
+
+def test_predicted_wrist_follows_the_turn_and_the_swing() -> None:
+    """A top-down TCP's heading is the arm's swing about the base minus the wrist angle: turning
+    the heading by +a at the same spot turns the wrist by -a; swinging out to a spot at a
+    larger base azimuth, by that azimuth."""
+    obs = _bottle_obs([0.1, 0.0, 1.0], yaw=0.0, wrist=0.5)
+    here = np.array([0.1, 0.0])
+    assert predicted_wrist_angle(obs, 0.3, here) == pytest.approx(0.5 - 0.3)
+    left = np.array([-0.56 + 0.66, 0.66])  # 45 deg left of the base
+    assert predicted_wrist_angle(obs, 0.0, left) == pytest.approx(0.5 + np.pi / 4)
+
+
+def test_grasp_heading_turns_the_other_way_when_the_wrist_is_wound() -> None:
+    """CoMani-Seq, sequence 4, init 2 (issue 14): after the bowl the wrist is at -0.79 rad and
+    the TCP heads 1.65 rad; the bottle grasp nearest that heading (pi) needs the wrist at about
+    -3.1 rad, past its limit (the descent ended 2.5 cm off the bottle). The symmetric grasp
+    needs about 0; from the home pose the nearest heading is kept."""
+    wound = _bottle_obs([0.136, 0.018, 1.0], yaw=1.65, wrist=-0.79)
+    point, heading = grasp_pose(wound, Entity.WINE_BOTTLE)
+    assert abs(predicted_wrist_angle(wound, heading, point[:2])) < 1.0
+    assert np.cos(heading) == pytest.approx(1.0)  # heading 0, not pi
+    twin = heading + np.pi
+    assert abs(predicted_wrist_angle(wound, twin, point[:2])) > WRIST_REPLAN_ANGLE
+    home = _bottle_obs([0.136, 0.018, 1.0], yaw=0.0, wrist=np.pi / 4)
+    assert grasp_pose(home, Entity.WINE_BOTTLE)[1] == pytest.approx(0.0)
+    home_turned = _bottle_obs([0.136, 0.018, 1.0], yaw=2.0, wrist=np.pi / 4)
+    assert grasp_pose(home_turned, Entity.WINE_BOTTLE)[1] == pytest.approx(np.pi)
+
+
+def test_grasp_heading_counts_where_the_object_is_carried() -> None:
+    """The carry keeps the grasp heading, and swinging the arm there turns the wrist: a grasp
+    fine where it is taken is turned when the destination would wind the wrist past the
+    limit (the cheese carried onto the wooden cabinet stopped 15 cm short, issue 14)."""
+    obs = _bottle_obs([-0.2, 0.36, 1.0], yaw=-1.0, wrist=-1.0, bottle=(-0.2, 0.36))
+    point, kept = grasp_pose(obs, Entity.WINE_BOTTLE)
+    assert abs(predicted_wrist_angle(obs, kept, point[:2])) < WRIST_REPLAN_ANGLE
+    far_right = np.array([0.06, -0.42])
+    _, turned = grasp_pose(obs, Entity.WINE_BOTTLE, held_at=(far_right,))
+    assert np.cos(kept - turned) == pytest.approx(-1.0)
+    assert abs(predicted_wrist_angle(obs, kept, far_right)) > WRIST_REPLAN_ANGLE
+    assert max(abs(predicted_wrist_angle(obs, turned, p)) for p in (point[:2], far_right)) < 2.0

@@ -16,7 +16,7 @@ from scipy.spatial.transform import Rotation
 from torch.utils.data import default_collate
 
 from comani.protocol import Policy, validate_output
-from comani.sim.keypoints import gripper_keypoints
+from comani.sim.gripper_keypoints import gripper_keypoints
 from comani.tasks import suite_tasks
 from policies.common.dataset import write_synthetic_dataset
 from policies.common.training import CheckpointMismatchError
@@ -287,7 +287,7 @@ def test_policy_protocol_history_and_reset(data: Path) -> None:
     first = policy.infer(_obs(data, 0, 0))
     for t in range(1, 6):
         policy.infer(_obs(data, 0, t))
-    assert len(policy._frames) == policy.model.config.n_obs  # bounded history
+    assert len(policy._frames) == policy.model.config.n_obs_steps  # bounded history
     policy.reset(task.instruction, task.subtasks[0])
     assert len(policy._frames) == 0
     np.testing.assert_allclose(policy.infer(_obs(data, 0, 0))["actions"], first["actions"])

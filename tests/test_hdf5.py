@@ -15,6 +15,8 @@ from comani.datagen.hdf5 import (
     DatasetError,
     DatasetWriter,
     Demo,
+    DemoMeta,
+    check_demo,
     demo_meta,
     progress_labels,
     summarize,
@@ -130,3 +132,68 @@ def test_check_reports_inconsistent_totals(tmp_path):
         f["data"].attrs["total"] = 99
     with Dataset(path) as ds:
         assert any("total 99" in p for p in ds.check())
+
+
+#: A generated demo's ``comani`` attribute exactly as the writer stored it before DemoMeta
+#: existed (comani/datagen/hdf5.py demo_meta + generate.write_part's slot and generation keys).
+STORED_META_JSON = (
+    '{"suite": "act", "paper_index": 3, "code_id": 5, "instruction": "Rotate the stove knob '
+    'right.", "subtask": {"action": "rotate", "modifier": "right", "patient": "stove_knob", '
+    '"target": null}, "init_index": -1, "source_demo": "src_0,src_1", "subtask_boundaries": '
+    '[0], "seed": 1234, "generation_suite": "act", "scene_stream": "generation", "mimicgen": '
+    '{"segments": [{"start": 0, "end": 40}], "sources": ["src_0"], "config": {"blend": 5}}, '
+    '"slot": 7, "generation": {"attempts": 2, "seconds": 1.5}}'
+)
+
+
+def test_demo_meta_reads_what_the_writer_stored_and_writes_it_back_byte_equal():
+    meta = DemoMeta.from_json(STORED_META_JSON)
+    assert (meta.suite, meta.paper_index, meta.code_id) == ("act", 3, 5)
+    assert (meta.action, meta.modifier, meta.patient, meta.target) == (
+        "rotate", "right", "stove_knob", None)
+    assert meta.source_demo == "src_0,src_1" and meta.subtask_boundaries == (0,)
+    assert meta.extra["slot"] == 7 and meta.extra["mimicgen"]["sources"] == ["src_0"]
+    assert meta.to_json() == STORED_META_JSON  # key order included: pack hashes stay the same
+    assert meta.task() is get_task(Suite.ACT, PaperIndex(Suite.ACT, 3))
+    # The builder the generator calls gives the same attribute.
+    built = demo_meta(meta.task(), init_index=-1, source_demo="src_0,src_1",
+                      subtask_boundaries=[0], seed=1234, generation_suite="act",
+                      scene_stream="generation", mimicgen=meta.extra["mimicgen"])
+    built.update(slot=7, generation=meta.extra["generation"])
+    assert json.dumps(built) == STORED_META_JSON
+
+
+def test_demo_meta_names_missing_and_malformed_keys():
+    attrs = json.loads(STORED_META_JSON)
+    del attrs["seed"], attrs["init_index"]
+    with pytest.raises(DatasetError, match=r"lack \['init_index', 'seed'\]"):
+        DemoMeta.from_attrs(attrs)
+    attrs = json.loads(STORED_META_JSON)
+    attrs["paper_index"] = "three"
+    with pytest.raises(DatasetError, match="malformed"):
+        DemoMeta.from_attrs(attrs)
+    with pytest.raises(DatasetError, match="not valid JSON"):
+        DemoMeta.from_json("{suite")
+    demo = make_demo()
+    del demo.meta["subtask_boundaries"]
+    with pytest.raises(DatasetError, match=r"lack \['subtask_boundaries'\]"):
+        check_demo(demo)
+
+
+def test_training_reader_parses_what_the_writer_writes(tmp_path):
+    """policies.common.dataset reads a DatasetWriter file through the same DemoMeta."""
+    from policies.common.dataset import WindowDataset
+
+    demos = [make_demo(3, 6, 0), make_demo(4, 9, 1), make_demo(2, 5, 2)]
+    demos[2].meta["subtask_boundaries"] = [4, 0]
+    path = write(tmp_path / "d.hdf5", demos)
+    dataset = WindowDataset(path, obs_keys=("actor_points",), n_obs=2, horizon=2, split=None)
+    assert [info.name for info in dataset.demos] == ["demo_0", "demo_1", "demo_2"]
+    for info, demo in zip(dataset.demos, demos, strict=True):
+        meta = DemoMeta.from_attrs(demo.meta)
+        assert (info.suite, info.paper_index, info.code_id, info.instruction) == (
+            meta.suite, meta.paper_index, meta.code_id, meta.instruction)
+        assert (info.action, info.modifier, info.patient, info.target) == (
+            meta.action, meta.modifier, meta.patient, meta.target or "")
+        assert info.length == demo.num_samples and info.split == meta.task().split.value
+    assert dataset.demos[2].subtask_starts == (0, 4)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -32,7 +33,7 @@ from policies.common.provenance import (
     write_sidecar,
 )
 from policies.common.training import TrainConfig, load_checkpoint, train_loop
-from policies.graphpoint import SHIPPED_CHECKPOINT
+from policies.graphpoint import MOD_ACT_CHECKPOINT
 
 MOD_ACT_ID = registry_provenance([("mod", "id"), ("act", "id")], "test")
 FAKE_POLICY = "comani.evaluation.fakes:make_policy"
@@ -159,14 +160,14 @@ def test_every_checkpoint_records_its_training_tasks_and_data_hashes(tmp_path: P
 
 def test_shipped_checkpoint_is_refused_on_mod_ood_with_the_overlap_named() -> None:
     with pytest.raises(LeakageError) as caught:
-        guard("graphpoint", SHIPPED_CHECKPOINT, suite_tasks("mod", "ood"))
+        guard("graphpoint", MOD_ACT_CHECKPOINT, suite_tasks("mod", "ood"))
     message = str(caught.value)
     assert "Act ID 1 = Mod OOD 13: trained on put/right bowl → stove" in message
     assert "--allow-leakage" in message and "\n" not in message
-    sidecar = json.loads(sidecar_path(SHIPPED_CHECKPOINT).read_text())
+    sidecar = json.loads(sidecar_path(MOD_ACT_CHECKPOINT).read_text())
     assert "reconstructed" in sidecar["provenance"]
-    assert guard("graphpoint", SHIPPED_CHECKPOINT, suite_tasks("mod", "id"))["leakage"] == {}
-    allowed = guard("graphpoint", SHIPPED_CHECKPOINT, suite_tasks("seq"), allow_leakage=True)
+    assert guard("graphpoint", MOD_ACT_CHECKPOINT, suite_tasks("mod", "id"))["leakage"] == {}
+    allowed = guard("graphpoint", MOD_ACT_CHECKPOINT, suite_tasks("seq"), allow_leakage=True)
     assert list(allowed["leakage"]) == ["5"] and allowed["training_data"] == "known"
 
 
@@ -228,14 +229,14 @@ def test_cli_prints_the_refusal_as_one_line(tmp_path: Path,
 def test_tables_mark_leaked_cells_and_label_unknown_training_data(tmp_path: Path) -> None:
     from comani import metrics, tables
 
-    leaky = metrics.synthetic_run("mod", 1.0, episodes_per_task=2, policy="graphpoint")
-    for record in leaky:
-        record.update(training_data="known", allow_leakage=True,
-                      leakage=["Act ID 1 = Mod OOD 13: trained on put/right bowl → stove"]
-                      if record["paper_index"] == 13 else [])
-    remote = metrics.synthetic_run("mod", 0.5, episodes_per_task=2, policy="remote")
-    for record in remote:
-        record.update(training_data="unknown", allow_leakage=False, leakage=[])
+    leaky = [replace(record, training_data="known", allow_leakage=True,
+                     leakage=["Act ID 1 = Mod OOD 13: trained on put/right bowl → stove"]
+                     if record.paper_index == 13 else [])
+             for record in metrics.synthetic_run("mod", 1.0, episodes_per_task=2,
+                                                 policy="graphpoint")]
+    remote = [replace(record, training_data="unknown", allow_leakage=False, leakage=[])
+              for record in metrics.synthetic_run("mod", 0.5, episodes_per_task=2,
+                                                  policy="remote")]
     episodes = metrics.load_runs([metrics.write_run(tmp_path / "a", leaky),
                                   metrics.write_run(tmp_path / "b", remote)])
     table = tables.build_table(episodes, Suite.MOD)

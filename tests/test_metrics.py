@@ -3,13 +3,14 @@ and the paper's reference rows (recomputed means must match the printed ones).""
 
 from __future__ import annotations
 
-import json
 import math
+from dataclasses import replace
 
 import pandas as pd
 import pytest
 
 from comani import metrics
+from comani.episode_records import EpisodeRecord, record_line
 from comani.tasks import CodeId, PaperIndex, Suite, get_task, suite_tasks
 
 SEQ_0 = get_task(Suite.SEQ, PaperIndex(Suite.SEQ, 0))
@@ -186,7 +187,7 @@ def test_pooled_rates_carry_wilson_intervals(tmp_path):
 def test_record_with_mixed_numbering_is_refused(tmp_path):
     task = get_task(Suite.MOD, PaperIndex(Suite.MOD, 0))  # paper 0 is code 1
     good = metrics.synthetic_episode(task, 0)
-    bad = dict(good, code_id=task.paper_index.value)  # the paper index written as the code ID
+    bad = replace(good, code_id=task.paper_index.value)  # the paper index written as the code ID
     with pytest.raises(metrics.RecordError, match=r"episodes.jsonl:2: .*mixes the two numberings"):
         _load(tmp_path, [good, bad])
 
@@ -217,7 +218,7 @@ def test_records_keep_both_numberings(tmp_path):
     ],
 )
 def test_invalid_records_name_file_line_and_problem(tmp_path, mutate, message):
-    record = metrics.synthetic_episode(SEQ_0, 0)
+    record = metrics.synthetic_episode(SEQ_0, 0).to_dict()  # a broken line is a plain dict
     mutate(record)
     records = [metrics.synthetic_episode(SEQ_0, 1), record]
     with pytest.raises(metrics.RecordError, match=rf"episodes.jsonl:2: .*{message}"):
@@ -225,16 +226,26 @@ def test_invalid_records_name_file_line_and_problem(tmp_path, mutate, message):
 
 
 def test_extra_keys_are_tolerated(tmp_path):
-    record = metrics.synthetic_episode(SEQ_0, 0)
-    record["seed"] = 7
-    record["result"]["acsr_detail"] = {"put": True}
-    record["result"]["subtasks"][0]["progress_trace"] = [0.1, 0.9]
+    record = replace(metrics.synthetic_episode(SEQ_0, 0), extra={"host_note": "lab 2"})
+    record.result["acsr_detail"] = {"put": True}
+    record.result["subtasks"][0]["progress_trace"] = [0.1, 0.9]
     assert len(_load(tmp_path, [record])) == 1
 
 
+def test_a_record_survives_reading_and_rewriting(tmp_path):
+    record = replace(metrics.synthetic_episode(SEQ_0, 3, switch="ss"), seed=7,
+                     extra={"host_note": "lab 2"})
+    line = record_line(record)
+    (read,) = metrics.write_run(tmp_path / "r", [record]).joinpath("episodes.jsonl").open()
+    assert read.rstrip("\n") == line
+    again = EpisodeRecord.from_dict(record.to_dict(), "here")
+    assert again == record and record_line(again) == line
+    assert "host_note" in line and '"seed": 7' in line
+
+
 def test_bad_json_is_located_but_a_cut_off_last_line_is_skipped(tmp_path):
-    good = json.dumps(metrics.synthetic_episode(SEQ_0, 0))
-    cut = json.dumps(metrics.synthetic_episode(SEQ_0, 1))[:40]
+    good = record_line(metrics.synthetic_episode(SEQ_0, 0))
+    cut = record_line(metrics.synthetic_episode(SEQ_0, 1))[:40]
     path = tmp_path / "episodes.jsonl"
     path.write_text(f"{good}\n{cut}")  # killed mid-write
     with pytest.warns(UserWarning, match=r"episodes.jsonl:2: skipping a cut-off last record"):
@@ -245,7 +256,7 @@ def test_bad_json_is_located_but_a_cut_off_last_line_is_skipped(tmp_path):
 
 
 def test_records_from_a_newer_schema_are_refused(tmp_path):
-    record = dict(metrics.synthetic_episode(SEQ_0, 0), schema=99)
+    record = replace(metrics.synthetic_episode(SEQ_0, 0), schema=99)
     with pytest.raises(metrics.RecordError, match="schema 99 is newer"):
         _load(tmp_path, [record])
 
@@ -254,9 +265,9 @@ def test_runner_prefix_disagreements_are_found(tmp_path):
     # subtask 3's goal first held between the completions of 1 and 2: the runner, counting
     # completion order (1, 3, 2), records a prefix of 1; the completed steps give 2
     record = metrics.synthetic_episode(SEQ_0, 0, completed_steps=[10, 30, 20])
-    record["result"]["ordered_prefix"] = 1
+    record.result["ordered_prefix"] = 1
     agreeing = metrics.synthetic_episode(SEQ_0, 1)
-    agreeing["result"]["ordered_prefix"] = 3
+    agreeing.result["ordered_prefix"] = 3
     episodes = _load(tmp_path, [record, agreeing])
     assert list(episodes["ordered_prefix"]) == [2, 3]
     assert list(metrics.prefix_disagreements(episodes)["init_index"]) == [0]
@@ -289,7 +300,7 @@ def _recomputed_means(reference: pd.DataFrame) -> list[tuple[str, str, float, fl
     for key, part in reference.groupby(keys, sort=False):
         suite = Suite(part["suite"].iloc[0])
         cells = part.dropna(subset=["paper_index"]).set_index("paper_index")["value"]
-        for aggregate, tasks in metrics._groups(suite).items():
+        for aggregate, tasks in metrics.aggregate_groups(suite).items():
             printed = part[part["aggregate"] == aggregate]["value"]
             recomputed = sum(cells[t.paper_index.value] for t in tasks) / len(tasks)
             out.append((" ".join(map(str, key)), aggregate, float(printed.iloc[0]), recomputed))
@@ -346,16 +357,16 @@ def test_reference_sr3_definitions_differ_only_for_graphpoint():
 
 def test_switch_audit_separates_on_time_early_and_stalled_progress_switches(tmp_path):
     ss = metrics.synthetic_episode(SEQ_0, 0, switch="ss", completed_steps=[90, None, None])
-    subtasks = ss["result"]["subtasks"]
+    subtasks = ss.result["subtasks"]
     subtasks[1]["action"] = {"ok": True}  # lifted and carried, goal not reached yet
     subtasks[2]["action"] = {"ok": False}  # never picked up
-    ss["result"]["switch_events"] = [
+    ss.result["switch_events"] = [
         {"step": 100, "subtask": 0, "cause": "progress"},
         {"step": 200, "subtask": 1, "cause": "progress"},
         {"step": 300, "subtask": 2, "cause": "progress"},
     ]
     es = metrics.synthetic_episode(SEQ_0, 0, completed_steps=[100, None, None])
-    es["result"]["switch_events"] = [{"step": 100, "subtask": 0, "cause": "goal"},
+    es.result["switch_events"] = [{"step": 100, "subtask": 0, "cause": "goal"},
                                      {"step": 400, "subtask": 1, "cause": "budget"}]
     mod = metrics.synthetic_episode(suite_tasks(Suite.MOD)[0], 0)
     episodes = pd.concat([_load(tmp_path, [ss], "ss"), _load(tmp_path, [es, mod], "es")])

@@ -146,7 +146,7 @@ def test_training_targets_decode_to_the_demonstrated_actions(name: str, action_s
 
 
 def test_point_policy_delta_applies_its_keypoint_motion_to_the_tcp(dataset_path: Path) -> None:
-    from policies.common.keypoints import keypoints_to_poses
+    from policies.common.keypoint_actions import keypoints_to_poses
 
     model, batch = _model_and_batch("point_policy", dataset_path, action_space="delta")
     points = model.command_keypoints(batch).double().numpy()

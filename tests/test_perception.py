@@ -36,6 +36,56 @@ def test_point_noise_keeps_shapes_and_changes_points():
     assert 0.005 < np.abs(jittered - points).mean() < 0.02
 
 
+class _EmptyCameras:
+    """A frame source whose every camera sees only background (no simulator needed)."""
+
+    camera = CameraModel(np.array([[50.0, 0, 32], [0, 50.0, 32], [0, 0, 1]]), np.eye(4), 64, 64)
+
+    def __init__(self):
+        self.renders = []
+
+    def render(self, images, width=None, height=None, camera="comani_shoulder"):
+        from comani.sim.camera import RenderedFrame
+
+        self.renders.append((camera, frozenset(images)))
+        frame = RenderedFrame(self.camera)
+        if images & {"depth", "segmentation"}:
+            frame.depth = np.full((64, 64), np.inf)
+            frame.segmentation = np.zeros((64, 64), dtype=np.int32)
+        return frame
+
+
+def test_perception_is_a_function_of_frames_world_state_geometry_and_subtask():
+    """No env: unseen entities get points on their boxes at the state's poses, the actor is the
+    keypoints of the state's TCP, and the same inputs give the same points."""
+    from comani.sim.gripper_keypoints import gripper_keypoints
+    from comani.sim.state import EntityGeometry, Pose, WorldState
+    from comani.tasks import SCENE_OBJECTS
+
+    subtask = suite_tasks("mod")[4].subtasks[0]  # cream cheese on the plate
+    poses = {e: Pose(np.array([0.1 * i, -0.05 * i, 0.85]), np.array([1.0, 0.0, 0.0, 0.0]))
+             for i, e in enumerate(SCENE_OBJECTS)}
+    geometry = {e: EntityGeometry(np.zeros(3), np.full(3, 0.02)) for e in SCENE_OBJECTS}
+    eef = Pose(np.array([0.0, 0.1, 1.0]), np.array([0.0, 1.0, 0.0, 0.0]))
+    world = WorldState(step=7, poses=poses, knob_angle=0.0, eef=eef, gripper_opening=0.05)
+    keys = frozenset({"actor_points", "patient_points", "target_points"})
+
+    def perceive():
+        perception = Perception(rng=np.random.default_rng(4))
+        return perception, perception.observe(_EmptyCameras(), world, geometry, subtask, keys)
+
+    perception, obs = perceive()
+    np.testing.assert_allclose(obs["actor_points"], gripper_keypoints(
+        eef.pos, quat_to_matrix(eef.quat), 0.05))  # identity extrinsics: camera = world
+    for key, entity in (("patient_points", subtask.patient), ("target_points", subtask.target)):
+        offsets = obs[key] - poses[entity].pos
+        assert obs[key].shape == (32, 3) and np.all(np.abs(offsets) <= 0.02 + 1e-12)
+        assert perception.status[entity.value] == "box (0 px)"
+    again = perceive()[1]
+    for key in keys:
+        np.testing.assert_array_equal(again[key], obs[key])
+
+
 @pytest.fixture(scope="module")
 def env():
     from comani.sim.testing import shared_env
@@ -71,7 +121,7 @@ def test_points_have_protocol_shapes_and_lie_on_their_objects(env):
 
 @pytest.mark.sim
 def test_actor_points_are_the_gripper_keypoints_in_the_camera_frame(env):
-    from comani.sim.keypoints import gripper_keypoints
+    from comani.sim.gripper_keypoints import gripper_keypoints
 
     env.reset(suite_tasks("mod")[0], 0)
     obs = env.observe(POINT_KEYS)
@@ -146,6 +196,11 @@ def _rigidly_moved(env, entity, before_world, pose_before):
 POINTS_AND_FRAME = frozenset({"patient_points", "cam_extrinsics"})
 
 
+def _perceive(perception, env, keys):
+    """A stand-alone perception's observation of the env's current state and subtask."""
+    return perception.observe(env.cameras, env.world_state(), env.geometry, env.subtask, keys)
+
+
 def test_points_are_drawn_without_replacement():
     from comani.sim.perception import draw_without_replacement
 
@@ -190,25 +245,24 @@ def test_a_hidden_entity_keeps_its_last_well_seen_points_moving_with_it(env):
     perception = Perception(locator=locator, views=("shoulder",), rng=np.random.default_rng(0))
     env.reset(suite_tasks("mod")[0], 0)  # the bowl
     bowl = Entity.BOWL
-    perception.set_subtask(env.subtask)
-    seen = perception.observe(env, POINTS_AND_FRAME)
+    seen = _perceive(perception, env, POINTS_AND_FRAME)
     assert perception.status[bowl.value].startswith("seen")
     assert len(np.unique(seen["patient_points"], axis=0)) == 32
     pose_before = env.entity_pose(bowl)
     locator.visible = 15  # fewer than MIN_VISIBLE_PIXELS: never sampled from
     _move_entity(env, bowl, np.array([0.05, -0.03, 0.10]), yaw=0.5)
-    hidden = perception.observe(env, POINTS_AND_FRAME)
+    hidden = _perceive(perception, env, POINTS_AND_FRAME)
     assert perception.status[bowl.value].startswith("tracked")
     expected = _rigidly_moved(env, bowl, _world(seen, "patient_points"), pose_before)
     np.testing.assert_allclose(_world(hidden, "patient_points"), expected, atol=1e-9)
     locator.visible = None  # visible again: a fresh, well-seen set
-    again = perception.observe(env, POINTS_AND_FRAME)
+    again = _perceive(perception, env, POINTS_AND_FRAME)
     assert perception.status[bowl.value].startswith("seen")
     assert not np.allclose(again["patient_points"], hidden["patient_points"])
     assert _inside_box(env, bowl, _world(again, "patient_points"), margin=0.015).mean() > 0.9
     perception.reset()  # never well seen in this episode: sampled on the collision box
     locator.visible = 15
-    boxed = perception.observe(env, POINTS_AND_FRAME)["patient_points"]
+    boxed = _perceive(perception, env, POINTS_AND_FRAME)["patient_points"]
     assert perception.status[bowl.value].startswith("box") and boxed.shape == (32, 3)
     env.reset(suite_tasks("mod")[0], 0)
 
@@ -219,8 +273,7 @@ def test_few_visible_pixels_still_give_distinct_points(env):
     locator.visible = 20
     perception = Perception(locator=locator, views=("shoulder",), rng=np.random.default_rng(0))
     env.reset(suite_tasks("mod")[0], 0)
-    perception.set_subtask(env.subtask)
-    points = perception.observe(env, POINTS_AND_FRAME)["patient_points"]
+    points = _perceive(perception, env, POINTS_AND_FRAME)["patient_points"]
     assert perception.status[Entity.BOWL.value] == "seen (20 px)"
     assert len(np.unique(points, axis=0)) == 20  # every visible pixel, none thrice
 
@@ -231,17 +284,16 @@ def test_track_mode_keeps_the_same_surface_points_and_marks_occlusion(env):
     perception = Perception(locator=locator, mode="track", rng=np.random.default_rng(0))
     env.reset(suite_tasks("mod")[0], 0)
     bowl = Entity.BOWL
-    perception.set_subtask(env.subtask)
-    first = perception.observe(env, POINTS_AND_FRAME)
+    first = _perceive(perception, env, POINTS_AND_FRAME)
     assert perception.visibility[bowl.value].mean() > 0.8  # drawn on what is seen
     assert perception.status[bowl.value].startswith("track")
     env.step_count += 10  # unmoved: identical points (new draws would differ)
-    np.testing.assert_array_equal(perception.observe(env, POINTS_AND_FRAME)["patient_points"],
+    np.testing.assert_array_equal(_perceive(perception, env, POINTS_AND_FRAME)["patient_points"],
                                   first["patient_points"])
     pose_before = env.entity_pose(bowl)
     _move_entity(env, bowl, np.array([-0.04, 0.02, 0.0]), yaw=-0.7)
     locator.visible = 0  # occluded: still tracked, all marked hidden
-    moved = perception.observe(env, POINTS_AND_FRAME)
+    moved = _perceive(perception, env, POINTS_AND_FRAME)
     expected = _rigidly_moved(env, bowl, _world(first, "patient_points"), pose_before)
     np.testing.assert_allclose(_world(moved, "patient_points"), expected, atol=1e-9)
     assert not perception.visibility[bowl.value].any()
@@ -252,15 +304,12 @@ def test_track_mode_keeps_the_same_surface_points_and_marks_occlusion(env):
 @pytest.mark.sim
 @pytest.mark.parametrize("views", [("front",), ("wrist",), ("shoulder", "front", "wrist")])
 def test_other_views_give_points_on_the_object_in_the_reference_frame(env, views):
-    from comani.sim.camera import camera_model
-
     task = suite_tasks("mod")[4]  # cream cheese on the plate
     env.reset(task, 0)
     perception = Perception(views=views, rng=np.random.default_rng(0))
-    perception.set_subtask(env.subtask)
-    obs = perception.observe(env, frozenset({"patient_points", "target_points",
-                                             "cam_extrinsics"}))
-    np.testing.assert_allclose(obs["cam_extrinsics"], camera_model(env).extrinsics)
+    obs = _perceive(perception, env, frozenset({"patient_points", "target_points",
+                                                "cam_extrinsics"}))
+    np.testing.assert_allclose(obs["cam_extrinsics"], env.cameras.camera_model().extrinsics)
     for key, entity in (("patient_points", task.subtasks[0].patient),
                         ("target_points", task.subtasks[0].target)):
         status = perception.status[entity.value]
@@ -311,7 +360,7 @@ def test_keypoint_constants_match_the_panda_gripper(env):
     """Root = hand flange, finger bases = finger bodies, tips = pads (at any opening)."""
     import mujoco
 
-    from comani.sim.keypoints import gripper_keypoints
+    from comani.sim.gripper_keypoints import gripper_keypoints
 
     env.reset(suite_tasks("mod")[0], 0)
     pos, rot = env.tcp_pose()
@@ -344,10 +393,10 @@ def test_keypoint_constants_match_the_panda_gripper(env):
 def test_one_pass_depth_and_segmentation_match_mujocos_renderer(env):
     """Guards the single-render shortcut against changes in mujoco.Renderer."""
     from comani.sim.camera import depth_and_segmentation, visible_geoms_option
-    from comani.sim.scene import DEFAULT_CAMERA
+    from comani.sim.robosuite_model import DEFAULT_CAMERA
 
     env.reset(suite_tasks("mod")[0], 0)
-    renderer = env.renderer(96, 96)
+    renderer = env.cameras.renderer(96, 96)
     renderer.update_scene(env.data, camera=DEFAULT_CAMERA, scene_option=visible_geoms_option())
     depth, geom_ids = depth_and_segmentation(renderer)
     renderer.enable_depth_rendering()
@@ -455,13 +504,17 @@ def test_bad_perception_specs_name_the_valid_forms(text):
 
 
 def test_a_spec_builds_the_perception_it_names():
+    from comani.sim.perception import perception_from_spec
     from comani.sim.perception_spec import parse_perception
 
-    perception = parse_perception("noisy:erode=1,dropout=0.2,jitter=0.005").build()
+    def build(text):
+        return perception_from_spec(parse_perception(text))
+
+    perception = build("noisy:erode=1,dropout=0.2,jitter=0.005")
     assert perception.locator.erode_px == 1
     assert perception.noise == PointNoise(dropout=0.2, jitter_std=0.005)
-    assert parse_perception("delay:steps=5").build().delay_steps == 5
-    assert parse_perception("front+wrist").build().views == ("front", "wrist")
+    assert build("delay:steps=5").delay_steps == 5
+    assert build("front+wrist").views == ("front", "wrist")
 
 
 def test_evaluate_rejects_a_bad_perception_spec_in_one_line(capsys, tmp_path):

@@ -107,8 +107,8 @@ SHIPPED_PROGRESS = 0.5844675
 
 def test_shipped_small_checkpoint_loads_and_predicts_as_before(monkeypatch: Any) -> None:
     from policies.common.dataset import synthetic_demo
-    from policies.graphpoint import make_policy
-    from policies.graphpoint import modeling_graphpoint as modeling
+    from policies.graphpoint import MOD_ACT_CHECKPOINT, make_policy
+    from policies.graphpoint import policy_graphpoint as modeling
 
     captured: dict[str, np.ndarray] = {}
     real = modeling.keypoints_to_action
@@ -118,7 +118,7 @@ def test_shipped_small_checkpoint_loads_and_predicts_as_before(monkeypatch: Any)
         return real(keypoints, gripper, cam)
 
     monkeypatch.setattr(modeling, "keypoints_to_action", spy)
-    policy = make_policy(freeze=False)
+    policy = make_policy(MOD_ACT_CHECKPOINT, freeze=False)
     assert policy.model.config.name == "small" and len(policy.model.local_blocks) == 2
     task = parse_task_ref("13", Suite.MOD)
     demo = synthetic_demo(task, 30, np.random.default_rng(0))
@@ -136,9 +136,9 @@ def test_shipped_small_checkpoint_loads_and_predicts_as_before(monkeypatch: Any)
 
 
 def test_pose_recovery_fits_all_six_keypoints() -> None:
-    from comani.sim.keypoints import RIGID_KEYPOINTS, gripper_keypoints, kabsch
+    from comani.sim.gripper_keypoints import RIGID_KEYPOINTS, gripper_keypoints, kabsch
     from comani.sim.rotations import rotvec_to_matrix
-    from policies.common.keypoints import fit_pose, keypoints_to_poses
+    from policies.common.keypoint_actions import fit_pose, keypoints_to_poses
 
     rot, pos = rotvec_to_matrix(np.array([2.9, 0.3, -0.2])), np.array([0.1, -0.2, 0.9])
     exact = gripper_keypoints(pos, rot, 0.05)

@@ -18,9 +18,9 @@ from typing import Any
 
 import pytest
 
+from comani import episode_records
 from comani.checkers import CHECKERS_VERSION
 from comani.evaluation import fakes
-from comani.evaluation import records as records_module
 from comani.evaluation.records import (
     EPISODES_FILE,
     LOCK_FILE,
@@ -267,7 +267,7 @@ def test_a_full_disk_stops_with_one_line_and_keeps_whole_records(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     run_fake(tmp_path / "probe", trials=1, tasks="0")
     size = (tmp_path / "probe" / EPISODES_FILE).stat().st_size
-    monkeypatch.setattr(records_module, "_open_for_append",
+    monkeypatch.setattr(episode_records, "_open_for_append",
                         lambda path: _FillingFile(path, int(2.5 * size)))
     with pytest.raises(DiskFullError, match=r"no space left on .*the 2 episode"):
         run_fake(tmp_path / "run")

@@ -285,7 +285,7 @@ def test_bad_arguments_fail_before_anything_runs(tmp_path: Path, options: dict[s
 
 def test_more_trials_than_matched_initial_states_is_refused(tmp_path: Path) -> None:
     from comani.evaluation.runner import check_initial_states
-    from comani.sim.scenes import load_scene_set
+    from comani.sim.scene_sets import load_scene_set
 
     available = len(load_scene_set("mod"))
     check_initial_states("mod", available)

@@ -7,12 +7,11 @@ import json
 import numpy as np
 import pytest
 
-from comani.sim.scenes import (
-    DEFAULT_COUNT,
+from comani.sim.scene_generation import DEFAULT_COUNT, _separated
+from comani.sim.scene_sets import (
     SCENE_VERSION,
     SceneFileError,
     SceneSet,
-    _separated,
     default_scene_path,
     load_scene_set,
 )
@@ -59,7 +58,7 @@ def test_separating_axis_test():
 
 @pytest.mark.sim
 def test_stored_states_validate_in_the_simulator():
-    from comani.sim.scenes import validate_scene_set
+    from comani.sim.scene_generation import validate_scene_set
     from comani.sim.testing import shared_env
 
     env = shared_env("mod")
@@ -70,7 +69,7 @@ def test_stored_states_validate_in_the_simulator():
 
 @pytest.mark.sim
 def test_generation_is_seeded_and_validated():
-    from comani.sim.scenes import footprint_overlaps, generate_scene_set
+    from comani.sim.scene_generation import footprint_overlaps, generate_scene_set
     from comani.sim.testing import shared_env
 
     env = shared_env("mod")

@@ -5,15 +5,32 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from policies.graphpoint import SHIPPED_CHECKPOINT, make_policy
+from policies.graphpoint import SHIPPED_CHECKPOINT, SHIPPED_CHECKPOINTS, make_policy
 
 
-def test_shipped_checkpoint_is_small_and_loads():
-    assert SHIPPED_CHECKPOINT.exists(), "rebuild it as docs/graphpoint.md describes"
-    assert SHIPPED_CHECKPOINT.stat().st_size < 8e6
-    policy = make_policy()  # no checkpoint, no config: the shipped one
+@pytest.mark.parametrize("suite", ["mod", "act"])
+def test_each_suite_ships_a_small_model_trained_on_its_own_id_tasks_only(suite):
+    from comani.provenance import checkpoint_provenance
+    from comani.tasks import suite_tasks
+
+    path = SHIPPED_CHECKPOINTS[suite]
+    assert path.exists(), "rebuild it as docs/graphpoint.md describes"
+    assert path.stat().st_size < 8e6
+    policy = make_policy(path)
     assert policy.model.config.name == "small"
     assert not policy.model.training
+    trained = {(t["suite"], t["code_id"]) for t in checkpoint_provenance(path)["tasks"]}
+    assert trained == {(suite, t.code_id.value) for t in suite_tasks(suite, "id")}
+
+
+def test_without_a_checkpoint_each_suite_gets_its_own_model_and_seq_the_mod_one():
+    from comani.policy_registry import default_checkpoint
+
+    assert SHIPPED_CHECKPOINTS["seq"] == SHIPPED_CHECKPOINTS["mod"] == SHIPPED_CHECKPOINT
+    for suite in ("mod", "act", "seq"):
+        assert default_checkpoint("graphpoint", suite=suite) == str(SHIPPED_CHECKPOINTS[suite])
+    assert default_checkpoint("graphpoint") == str(SHIPPED_CHECKPOINT)
+    assert make_policy().model.config.name == "small"  # no suite named: the Mod model
 
 
 def test_variant_without_checkpoint_is_a_clear_error():
@@ -23,16 +40,21 @@ def test_variant_without_checkpoint_is_a_clear_error():
 
 def test_a_run_without_checkpoint_records_the_shipped_one_and_its_hash():
     from comani.evaluation.records import portable_path, sha256_of
-    from comani.evaluation.runner import _run_config
+    from comani.evaluation.request import EvaluationRequest
 
     def recorded(variant=None, **policy_kwargs):
-        config, _, _ = _run_config("graphpoint", "mod", "0", 1, "es", None, variant, "none", 0,
-                                   None, 128, policy_kwargs)
+        request = EvaluationRequest("graphpoint", "mod", tasks="0", trials=1, variant=variant,
+                                    policy_kwargs=policy_kwargs)
+        config, _, _ = request.run_config()
         return config.checkpoint, config.checkpoint_sha256
 
     shipped = portable_path(SHIPPED_CHECKPOINT.resolve())
     assert not Path(shipped).is_absolute()  # records stay valid in a clone elsewhere
     assert recorded() == (shipped, sha256_of(SHIPPED_CHECKPOINT))
+    act = SHIPPED_CHECKPOINTS["act"]
+    act_config, _, _ = EvaluationRequest("graphpoint", "act", tasks="0", trials=1).run_config()
+    assert (act_config.checkpoint, act_config.checkpoint_sha256) == (
+        portable_path(act.resolve()), sha256_of(act))
     assert recorded(variant="no_rpc") == (None, None)  # nothing ships: make_policy says so
     assert recorded(config="tiny") == (None, None)  # an untrained model was asked for
 

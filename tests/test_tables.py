@@ -6,6 +6,7 @@ from __future__ import annotations
 import re
 import shutil
 import subprocess
+from dataclasses import replace
 
 import pytest
 import typer
@@ -244,7 +245,7 @@ def test_cli_tells_two_runs_of_one_policy_apart_by_directory(tmp_path):
 
 def test_cli_reports_a_bad_record_with_its_line(tmp_path):
     task = get_task(Suite.MOD, PaperIndex(Suite.MOD, 0))
-    bad = dict(metrics.synthetic_episode(task, 0), code_id=0)
+    bad = replace(metrics.synthetic_episode(task, 0), code_id=0)
     run = metrics.write_run(tmp_path / "bad", [bad])
     result = CliRunner().invoke(_app(), ["table", str(run)])
     assert result.exit_code == 2

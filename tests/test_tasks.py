@@ -172,3 +172,44 @@ def test_parser_short_and_separators():
         (Action.PUT, Entity.WINE_BOTTLE),
         (Action.SWEEP, Entity.BOWL),
     ]
+
+
+def test_seq_ood_count_matches_the_mod_tasks_of_its_steps():
+    """A sequence counts its OOD steps from the Mod tasks they are (stored, not looked up)."""
+    for task in suite_tasks("seq"):
+        expected = sum(
+            get_task(Suite.MOD, step.atomic).split is Split.OOD for step in task.subtasks
+        )
+        assert task.ood_count == expected
+        assert (task.split is Split.OOD) == (expected > 0)
+    for task in suite_tasks("mod"):
+        assert task.ood_count == int(task.split is Split.OOD)
+
+
+def _comani_imports(module_file) -> set[str]:
+    import ast
+
+    tree = ast.parse(module_file.read_text(encoding="utf-8"))
+    names = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.module:
+            names.add(node.module)
+        elif isinstance(node, ast.Import):
+            names.update(alias.name for alias in node.names)
+    return {name for name in names if name.startswith("comani")}
+
+
+def test_task_types_sit_below_the_registry_and_the_parser():
+    """registry -> language -> task, never back: the registry <-> language circle stays cut."""
+    from pathlib import Path
+
+    import comani.tasks
+    import comani.tasks.registry
+    import comani.tasks.task
+
+    package = Path(comani.tasks.__file__).parent
+    assert "comani.tasks.registry" not in _comani_imports(package / "language.py")
+    assert _comani_imports(package / "task.py") <= {"comani.tasks.ids", "comani.tasks.vocabulary"}
+    # The old import path keeps working for code that names the registry.
+    assert comani.tasks.registry.Subtask is comani.tasks.task.Subtask is comani.tasks.Subtask
+    assert comani.tasks.registry.Task is comani.tasks.task.Task is comani.tasks.Task

@@ -23,6 +23,7 @@ import shutil
 import time
 import traceback
 from collections.abc import Callable, Mapping
+from contextlib import AbstractContextManager, ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -31,8 +32,10 @@ import numpy as np
 
 from comani.datagen.hdf5 import Dataset, DatasetError, DatasetWriter, Demo
 from comani.datagen.stats import TaskStats, build_stats, write_stats
+from comani.errors import CoManiError
 from comani.importing import load_target
-from comani.processes import pid_alive
+from comani.progress import ProgressFactory, progress_bar
+from comani.run_dir import check_same_run, read_identity, remaining, run_lock, write_atomically
 from comani.tasks import Split, Suite, Task, suite_tasks
 
 
@@ -128,7 +131,7 @@ class RunSettings:
                 "scene_set_version": self.scene_set_version, **dict(self.identity)}
 
 
-class GenerationError(RuntimeError):
+class GenerationError(CoManiError, RuntimeError):
     """The run cannot start or could not finish; the message says what to do."""
 
 
@@ -145,35 +148,27 @@ def demos_dir(out: Path) -> Path:
 # ------------------------------------------------------------------------------------------
 
 
-def acquire_lock(parts: Path) -> Path:
-    """One generator per output: a second one would race on the same slots."""
+#: How a refused resume is fixed (ends the message naming the settings that differ).
+PLAN_FIX = ("rerun with the original settings to resume, pass --fresh to discard them, or "
+            "choose another --out")
+
+
+def generation_lock(parts: Path) -> AbstractContextManager[None]:
+    """One generator per output: a second one would race on the same slots
+    (:func:`comani.run_dir.run_lock` on ``<out>.parts/LOCK``, dropped by the kernel when its
+    owner dies)."""
     parts.mkdir(parents=True, exist_ok=True)
-    lock = parts / "LOCK"
-    if lock.exists():
-        text = lock.read_text().strip()
-        pid = int(text) if text.isdigit() else -1
-        if pid > 0 and pid != os.getpid() and pid_alive(pid):
-            raise GenerationError(f"another `comani generate` (pid {pid}) is writing {parts}; "
-                                  "wait for it to finish, or stop it, then rerun")
-    lock.write_text(str(os.getpid()))
-    return lock
+    return run_lock(parts, tool="comani generate", error=GenerationError)
 
 
 def check_plan(settings: RunSettings) -> None:
     """Refuse to resume parts made with different settings (they would mix two datasets)."""
     path = settings.parts / "plan.json"
     plan = settings.plan()
-    if path.exists():
-        old = json.loads(path.read_text())
-        changed = sorted(k for k in set(old) | set(plan) if old.get(k) != plan.get(k))
-        if changed:
-            details = ", ".join(f"{k}: {old.get(k)!r} -> {plan.get(k)!r}" for k in changed)
-            raise GenerationError(
-                f"{settings.parts} holds demos generated with other settings ({details}); "
-                "rerun with the original settings to resume, pass --fresh to discard them, "
-                "or choose another --out"
-            )
-    path.write_text(json.dumps(plan, indent=2, sort_keys=True) + "\n")
+    old = read_identity(path, error=GenerationError, fix=PLAN_FIX)
+    if old is not None:
+        check_same_run(settings.parts, old, plan, fix=PLAN_FIX, error=GenerationError)
+    write_atomically(path, json.dumps(plan, indent=2, sort_keys=True) + "\n")
 
 
 def scan_parts(out: Path, log: Callable[[str], None] = print) -> dict[str, Path]:
@@ -316,18 +311,22 @@ class RunReport:
     wall_seconds: float
 
 
-def run_generation(settings: RunSettings, console: Any | None = None) -> RunReport:
-    """Generate every missing slot, merge, and write stats. Safe to rerun after a crash."""
+def run_generation(settings: RunSettings, console: Any | None = None,
+                   progress: ProgressFactory | None = None) -> RunReport:
+    """Generate every missing slot, merge, and write stats. Safe to rerun after a crash.
+
+    ``console`` (rich) prints the resume and damaged-part notes; ``progress`` draws one bar
+    per task (None: the installed renderer, comani.progress).
+    """
     from rich.console import Console
 
     console = console or Console()
     if settings.fresh and settings.parts.exists():
         shutil.rmtree(settings.parts)
-    lock = acquire_lock(settings.parts)
-    try:
+    with generation_lock(settings.parts):
         check_plan(settings)
         done = scan_parts(settings.out, lambda m: console.print(f"[yellow]{m}"))
-        pending = [s for s in settings.slots() if s.file_name not in done]
+        pending = remaining(settings.slots(), lambda s: s.file_name in done)
         tallies = {t.label: Tally() for t in settings.tasks}
         for slot in settings.slots():
             if slot.file_name in done:
@@ -337,60 +336,43 @@ def run_generation(settings: RunSettings, console: Any | None = None) -> RunRepo
                           f"{len(pending)} to go")
         start = time.perf_counter()
         if pending:
-            _execute(settings, pending, tallies, console)
+            _execute(settings, pending, tallies, progress)
         wall = time.perf_counter() - start
         new = sum(t.finished for t in tallies.values())
         failed = {k: t.failed_slots for k, t in tallies.items() if t.failed_slots}
         total, stats_file = merge_parts(settings, wall_seconds=wall, new_demos=new)
         return RunReport(settings.out, stats_file, total, new, failed, wall)
-    finally:
-        lock.unlink(missing_ok=True)
-
-
-def _progress(console: Any):
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
-
-    return Progress(
-        TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-        TextColumn("gen. success {task.fields[rate]:>4}"),
-        TextColumn("({task.fields[tries]} tries)"),
-        TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(), console=console,
-    )
 
 
 def _execute(settings: RunSettings, pending: list[Slot], tallies: dict[str, Tally],
-             console: Any) -> None:
-    """Run the pending slots in-process (workers=0) or in worker processes."""
+             progress: ProgressFactory | None) -> None:
+    """Run the pending slots in-process (workers=0) or in worker processes, one progress bar
+    per task (demos done, generation success rate, attempts)."""
     by_label = {t.label: t for t in settings.tasks}
-    with _progress(console) as progress:
+    with ExitStack() as bars:
         rows = {}
         for label, tally in tallies.items():
             task = by_label[label]
-            rows[label] = progress.add_task(
+            rows[label] = bars.enter_context(progress_bar(
+                progress, settings.demos,
                 f"{label} (code:{task.code_id.value}) {task.instruction[:44]}",
-                total=settings.demos, completed=tally.done_before, rate="-", tries=0)
+                completed=tally.done_before, rate="-", tries=0))
 
         def handle(message: tuple) -> None:
             kind, label = message[0], message[1]
             tally = tallies[label]
+            finished = 0
             if kind == "attempt":
                 tally.attempts += 1
                 tally.successes += bool(message[2])
             elif kind == "slot":
                 if message[3]:
                     tally.finished += 1
+                    finished = 1
                 else:
                     tally.failed_slots += 1
                     log_gave_up(settings.out, label, message)
-            progress.update(rows[label], completed=tally.done_before + tally.finished,
-                            rate=tally.rate, tries=tally.attempts)
+            rows[label].advance(finished, rate=tally.rate, tries=tally.attempts)
 
         if settings.workers <= 0:
             factory = settings.factory.build()

@@ -10,6 +10,10 @@ so the layout is defined once::
         actions (T,7) float32, states (T,S) float64, rewards (T,), dones (T,), obs/<key> (T,...)
     /mask/train, /mask/valid   demo names as bytes
 
+A demo's ``comani`` attribute is defined by :class:`DemoMeta` (``to_attrs``/``from_attrs``),
+which the generator, the trainers' loader and the test fixtures share; :class:`Demo` carries it
+as the stored dict.
+
 A writer fills a temporary file and renames it into place only when complete, so a file that
 exists under its final name was closed properly; a crash leaves at most a ``*.tmp`` file.
 """
@@ -26,7 +30,8 @@ from typing import Any
 import h5py
 import numpy as np
 
-from comani.tasks import SCENE_OBJECTS, Task
+from comani.errors import CoManiError
+from comani.tasks import SCENE_OBJECTS, PaperIndex, Suite, Task, get_task
 
 #: Bumped whenever the layout changes incompatibly.
 FORMAT_VERSION = "1.0"
@@ -55,7 +60,7 @@ DEMO_META_KEYS = ("suite", "paper_index", "code_id", "instruction", "subtask", "
 _COMPRESSED = {"rgb", "depth", "scene_points"}
 
 
-class DatasetError(ValueError):
+class DatasetError(CoManiError, ValueError):
     """A dataset file that cannot be read, or that breaks the layout; says which file and why."""
 
 
@@ -88,23 +93,111 @@ class Demo:
                 self.dones[-1] = 1
 
 
+@dataclass(frozen=True)
+class DemoMeta:
+    """A demo's ``comani`` attribute, typed: the one definition the writers and readers share.
+
+    ``to_attrs`` gives the JSON dict exactly as stored (key order included, so a rewritten file
+    hashes the same) and ``from_attrs`` reads it back; keys beyond :data:`DEMO_META_KEYS`
+    (``slot``, ``generation``, ``mimicgen``, ...) travel unchanged in ``extra``.
+    """
+
+    suite: str
+    paper_index: int
+    code_id: int
+    instruction: str
+    action: str
+    modifier: str
+    patient: str
+    target: str | None  # None when the subtask has none (rotate)
+    init_index: int
+    source_demo: str | None
+    subtask_boundaries: tuple[int, ...]
+    seed: int
+    extra: Mapping[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def for_task(cls, task: Task, *, init_index: int, source_demo: str | None,
+                 subtask_boundaries: Sequence[int], seed: int, **extra: Any) -> DemoMeta:
+        """The metadata of a demo of an atomic task (both the paper index and code ID)."""
+        (subtask,) = task.subtasks
+        graph = subtask.to_dict()
+        return cls(suite=task.suite.value, paper_index=task.paper_index.value,
+                   code_id=task.code_id.value, instruction=task.instruction,
+                   action=str(graph["action"]), modifier=str(graph["modifier"]),
+                   patient=str(graph["patient"]),
+                   target=None if graph["target"] is None else str(graph["target"]),
+                   init_index=int(init_index), source_demo=source_demo,
+                   subtask_boundaries=tuple(int(b) for b in subtask_boundaries),
+                   seed=int(seed), extra=dict(extra))
+
+    @classmethod
+    def from_attrs(cls, attrs: Mapping[str, Any]) -> DemoMeta:
+        """Read a stored attribute; :class:`DatasetError` says which keys are missing or bad."""
+        missing = [k for k in DEMO_META_KEYS if k not in attrs]
+        if missing:
+            raise DatasetError(f"comani attrs lack {missing}")
+        try:
+            subtask = attrs["subtask"]
+            source_demo = attrs["source_demo"]
+            return cls(
+                suite=str(attrs["suite"]), paper_index=int(attrs["paper_index"]),
+                code_id=int(attrs["code_id"]), instruction=str(attrs["instruction"]),
+                action=str(subtask["action"]), modifier=str(subtask["modifier"]),
+                patient=str(subtask["patient"]),
+                target=None if subtask.get("target") is None else str(subtask["target"]),
+                init_index=int(attrs["init_index"]),
+                source_demo=None if source_demo is None else str(source_demo),
+                subtask_boundaries=tuple(int(b) for b in attrs["subtask_boundaries"] or ()),
+                seed=int(attrs["seed"]),
+                extra={k: v for k, v in attrs.items() if k not in DEMO_META_KEYS})
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise DatasetError(f"comani attrs are malformed ({type(exc).__name__}: {exc})") \
+                from exc
+
+    @classmethod
+    def from_json(cls, text: str | bytes) -> DemoMeta:
+        """Read the JSON string of a demo group's ``comani`` attribute."""
+        try:
+            attrs = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise DatasetError(f"comani attrs are not valid JSON ({exc})") from exc
+        if not isinstance(attrs, Mapping):
+            raise DatasetError(f"comani attrs are a JSON {type(attrs).__name__}, not an object")
+        return cls.from_attrs(attrs)
+
+    def to_attrs(self) -> dict[str, Any]:
+        """The JSON dict as stored, in the stored key order."""
+        attrs: dict[str, Any] = {
+            "suite": self.suite,
+            "paper_index": self.paper_index,
+            "code_id": self.code_id,
+            "instruction": self.instruction,
+            "subtask": {"action": self.action, "modifier": self.modifier,
+                        "patient": self.patient, "target": self.target},
+            "init_index": self.init_index,
+            "source_demo": self.source_demo,
+            "subtask_boundaries": list(self.subtask_boundaries),
+            "seed": self.seed,
+        }
+        attrs.update(self.extra)
+        return attrs
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_attrs())
+
+    def task(self) -> Task:
+        """The registry task the demo shows (``ValueError``/``KeyError`` if it has none)."""
+        suite = Suite.parse(self.suite)
+        return get_task(suite, PaperIndex(suite, self.paper_index))
+
+
 def demo_meta(task: Task, *, init_index: int, source_demo: str, subtask_boundaries: Sequence[int],
               seed: int, **extra: Any) -> dict[str, Any]:
-    """A demo's ``comani`` attribute for an atomic task (both the paper index and code ID)."""
-    (subtask,) = task.subtasks
-    meta: dict[str, Any] = {
-        "suite": task.suite.value,
-        "paper_index": task.paper_index.value,
-        "code_id": task.code_id.value,
-        "instruction": task.instruction,
-        "subtask": {k: subtask.to_dict()[k] for k in ("action", "modifier", "patient", "target")},
-        "init_index": int(init_index),
-        "source_demo": source_demo,
-        "subtask_boundaries": [int(b) for b in subtask_boundaries],
-        "seed": int(seed),
-    }
-    meta.update(extra)
-    return meta
+    """A demo's ``comani`` attribute for an atomic task, as the dict :class:`Demo` carries."""
+    return DemoMeta.for_task(task, init_index=init_index, source_demo=source_demo,
+                             subtask_boundaries=subtask_boundaries, seed=seed,
+                             **extra).to_attrs()
 
 
 def progress_labels(length: int) -> np.ndarray:
@@ -132,9 +225,10 @@ def check_demo(demo: Demo, where: str = "demo") -> None:
     for key, value in demo.obs.items():
         if key not in REQUIRED_OBS and len(value) != n:
             problems.append(f"obs/{key} has {len(value)} steps, expected {n}")
-    missing = [k for k in DEMO_META_KEYS if k not in demo.meta]
-    if missing:
-        problems.append(f"comani attrs lack {missing}")
+    try:
+        DemoMeta.from_attrs(demo.meta)
+    except DatasetError as exc:
+        problems.append(str(exc))
     if problems:
         raise DatasetError(f"{where}: " + "; ".join(problems))
 

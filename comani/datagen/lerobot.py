@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from comani.datagen.hdf5 import open_dataset
-from comani.sim.scene import CONTROL_HZ
+from comani.sim.robosuite_model import CONTROL_HZ
 
 CODEBASE_VERSION = "v3.0"
 CHUNK_SIZE = 1000

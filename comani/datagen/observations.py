@@ -112,19 +112,17 @@ def _roles(env: Any) -> dict[str, Any]:
 def to_body(env: Any, entity: Any, points: np.ndarray) -> np.ndarray:
     """Reference-camera points -> the entity's body frame (to carry them with the entity)."""
     camera = reference_camera(env)
-    rot, trans = world_from_body(env, entity)
+    rot, trans = world_from_body(env.entity_pose(entity))
     return (camera.camera_to_world(points) - trans) @ rot
 
 
 def from_body(env: Any, entity: Any, body_points: np.ndarray) -> np.ndarray:
-    rot, trans = world_from_body(env, entity)
+    rot, trans = world_from_body(env.entity_pose(entity))
     return reference_camera(env).world_to_camera(body_points @ rot.T + trans)
 
 
 def reference_camera(env: Any) -> Any:
-    from comani.sim.camera import camera_model
-
-    return camera_model(env)
+    return env.cameras.camera_model()
 
 
 def render_observations(env: Any, states: np.ndarray, keys: Sequence[str]

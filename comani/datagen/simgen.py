@@ -131,7 +131,7 @@ def sample_fresh_scene(env: Any, seed: int) -> Any:
     lanes, no goal already true), run with a seed from the generation or source stream instead
     of the evaluation seed, so no generated demo starts from an evaluation state.
     """
-    from comani.sim.scenes import generate_scene_set
+    from comani.sim.scene_generation import generate_scene_set
 
     (state,) = generate_scene_set(env, count=1, seed=seed).states
     env.apply_placements(state.placements(), state.knob_angle)
@@ -246,7 +246,7 @@ class MimicGenFactory:
         self.image_size = int(image_size)
         self.points_every = max(1, int(points_every))
         self.timer = Timer()
-        self.env = (env_factory or make_env)(env_suite(self.suite), camera=False,
+        self.env = (env_factory or make_env)(env_suite(self.suite),
                                              image_size=image_size, control="absolute", seed=0)
         self.env.set_observation_keys(())
         self._sources: dict[str, list[SourceDemo]] = {}
@@ -288,7 +288,7 @@ class MimicGenFactory:
 
     def _record_sources(self, task: Task, path: Path) -> None:
         """Scripted-expert episodes on source scenes, written in the dataset layout."""
-        from comani.datagen.experts import run_expert
+        from comani.datagen.source_demos import run_expert
 
         with DatasetWriter(path, env_args=env_args(self.suite, self.image_size),
                            suite=task.suite.value, scene_set_version="sources") as writer:
@@ -360,7 +360,7 @@ class MimicGenFactory:
         if self._model_xml is None:
             self._model_xml = self.env.model_xml()
         # init_index -1: not an evaluation scene; ``seed`` redraws it with
-        # comani.sim.scenes.generate_scene_set(env, count=1, seed=seed)
+        # comani.sim.scene_generation.generate_scene_set(env, count=1, seed=seed)
         meta = demo_meta(task, init_index=-1, source_demo=",".join(source_names),
                          subtask_boundaries=[0], seed=seed,
                          generation_suite=self.suite.value,

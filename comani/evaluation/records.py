@@ -16,58 +16,63 @@ it (:func:`effective_records`).
 ``python -m comani.evaluation.records RUN_A RUN_B`` checks that two run directories hold the
 same episodes with the same records (timings aside), e.g. a local and a Ray run, or a resumed
 run and an uninterrupted one.
+
+The record itself (its fields, the one reader and the one writer of ``episodes.jsonl``) is
+:mod:`comani.episode_records`; this module adds the run around it: identity, lock, comparison.
 """
 
 from __future__ import annotations
 
-import errno
-import fcntl
 import hashlib
 import json
-import math
 import os
 import sys
 from collections import Counter
-from collections.abc import Iterable, Iterator, Mapping
-from contextlib import contextmanager, suppress
+from collections.abc import Iterable, Mapping
+from contextlib import AbstractContextManager
 from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 from comani import __version__
 from comani.checkers import CHECKERS_VERSION
-from comani.processes import pid_alive
+from comani.episode_records import (
+    EPISODES_FILE,
+    RUN_FILE,
+    VOLATILE_FIELDS,
+    is_error_record,
+    json_default,
+    read_episodes,
+    write_error,
+)
+from comani.episode_records import ERROR_STATUS as ERROR_STATUS
+from comani.episode_records import RECORD_SCHEMA as RECORD_SCHEMA
+from comani.episode_records import DiskFullError as DiskFullError
+from comani.episode_records import EpisodeWriter as EpisodeWriter
+from comani.episode_records import RecordsCorruptError as RecordsCorruptError
+from comani.run_dir import LOCK_FILE as LOCK_FILE
+from comani.run_dir import (
+    RunDirConflictError,
+    RunDirLockedError,
+    check_same_run,
+    field_differences,
+    read_identity,
+    write_atomically,
+)
+from comani.run_dir import run_lock as shared_run_lock
 from comani.sim.perception_spec import DEFAULT_SPEC
 
-RUN_FILE = "run.json"
-EPISODES_FILE = "episodes.jsonl"
 REPLAYS_DIR = "replays"
-LOCK_FILE = "LOCK"
-#: Bump when a record's fields change meaning (readers check it). 2: ``status``/``error``
-#: (error records), ``checkers_version`` and the identity fields in ``config``.
-RECORD_SCHEMA = 2
-#: ``status`` of a record for an episode that could not be evaluated (absent: evaluated).
-ERROR_STATUS = "error"
-#: Record fields (at any depth) that legitimately differ between two plays of one episode.
-VOLATILE_FIELDS = frozenset({"wall_time"})
 #: Where relative checkpoint paths in records start from: the checkout holding this package.
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
-class RunConflictError(ValueError):
+class RunConflictError(RunDirConflictError):
     """The output directory belongs to a different run (another identity)."""
 
 
-class RecordsCorruptError(ValueError):
-    """An ``episodes.jsonl`` line other than the last one cannot be read."""
-
-
-class RunLockedError(ValueError):
+class RunLockedError(RunDirLockedError):
     """Another evaluation is writing to the same run directory."""
-
-
-class DiskFullError(ValueError):
-    """A record could not be written for lack of space (what was written before is kept)."""
 
 
 @dataclass(frozen=True, order=True)
@@ -161,13 +166,12 @@ def identity_of(config: Mapping[str, Any]) -> dict[str, Any]:
 
 def identity_differences(before: Mapping[str, Any], now: Mapping[str, Any]) -> list[str]:
     """``name: X there, Y now`` for every identity field that differs."""
-    return [f"{name}: {before.get(name)!r} there, {now.get(name)!r} now"
-            for name in now if before.get(name) != now[name]]
+    return [str(d) for d in field_differences(before, now)]
 
 
 def _plain(value: Any) -> Any:
     """JSON's view of a value (tuples are lists), so run.json and live configs compare equal."""
-    return json.loads(json.dumps(value, default=_json_default))
+    return json.loads(json.dumps(value, default=json_default))
 
 
 def portable_path(path: str | os.PathLike[str] | None) -> str | None:
@@ -203,6 +207,10 @@ def sha256_of(path: str | os.PathLike[str] | None) -> str | None:
     return digest.hexdigest()
 
 
+#: How a refused rerun is fixed (the message of every identity conflict ends with it).
+IDENTITY_FIX = "pass another --out to start a new run, or repeat the original options to resume it"
+
+
 def check_run_identity(out_dir: Path, config: RunConfig,
                        records: Iterable[Mapping[str, Any]]) -> None:
     """Refuse to add to ``out_dir`` unless run.json and every record there are this run.
@@ -215,21 +223,16 @@ def check_run_identity(out_dir: Path, config: RunConfig,
     records = list(records)
     run_file = out_dir / RUN_FILE
     sources: list[tuple[str, Mapping[str, Any]]] = []
-    if run_file.exists() and records:
-        try:
-            sources.append((str(run_file), json.loads(run_file.read_text())))
-        except (OSError, json.JSONDecodeError) as exc:
-            raise RunConflictError(f"{run_file} cannot be read ({exc}); move the directory "
-                                   "aside or pass another --out") from None
+    if records:
+        stored = read_identity(run_file, error=RunConflictError)
+        if stored is not None:
+            sources.append((str(run_file), stored))
     for number, record in enumerate(records, start=1):
         sources.append((f"{out_dir / EPISODES_FILE} record {number}",
                         record.get("config") or record))
     for where, stored in sources:
-        differing = identity_differences(identity_of(stored), now)
-        if differing:
-            raise RunConflictError(
-                f"{out_dir} holds a different run ({'; '.join(differing)}; in {where}); pass "
-                "another --out to start a new run, or repeat the original options to resume it")
+        check_same_run(out_dir, identity_of(stored), now, fix=IDENTITY_FIX,
+                       error=RunConflictError, source=where)
 
 
 def write_run_file(out_dir: Path, config: RunConfig) -> None:
@@ -238,91 +241,17 @@ def write_run_file(out_dir: Path, config: RunConfig) -> None:
     run_file = out_dir / RUN_FILE
     if run_file.exists() and read_episodes(out_dir / EPISODES_FILE):
         return
-    tmp = run_file.with_suffix(".json.tmp")
     try:
-        tmp.write_text(json.dumps(config.to_dict(), indent=2) + "\n")
-        tmp.replace(run_file)
+        write_atomically(run_file, json.dumps(config.to_dict(), indent=2) + "\n")
     except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise _write_error(exc, run_file) from None
+        raise write_error(exc, run_file) from None
 
 
-@contextmanager
-def run_lock(out_dir: Path) -> Iterator[None]:
-    """One evaluation per run directory: a second one would play the same episodes again.
-
-    An advisory ``flock`` on ``LOCK`` (which holds the owner's pid, for the message): the kernel
-    drops it when its owner dies, so a lock left by ``kill -9`` never blocks the rerun.
-    """
-    path = out_dir / LOCK_FILE
-    for _ in range(3):  # the holder unlinks LOCK on release: lock the file that is there now
-        handle = _lock(path, out_dir)
-        try:
-            if os.stat(path).st_ino == os.fstat(handle.fileno()).st_ino:
-                break
-        except FileNotFoundError:
-            pass
-        handle.close()
-    else:
-        raise RunLockedError(f"another `comani evaluate` keeps taking {path}; rerun later")
-    try:
-        handle.seek(0)
-        handle.truncate()
-        handle.write(str(os.getpid()))
-        handle.flush()
-        yield
-    finally:
-        path.unlink(missing_ok=True)
-        handle.close()
-
-
-def _lock(path: Path, out_dir: Path) -> IO[str]:
-    """Open ``path`` and take its lock, or raise :class:`RunLockedError` naming the holder."""
-    try:
-        handle = open(path, "a+", encoding="utf-8")  # noqa: SIM115 - held for the whole run
-    except OSError as exc:
-        raise _write_error(exc, path) from None
-    handle.seek(0)
-    text = handle.read().strip()
-    owner = int(text) if text.isdigit() else -1
-    try:
-        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        held_elsewhere = False
-    except BlockingIOError:
-        held_elsewhere = True
-    except OSError:  # a filesystem without flock (some NFS): trust the pid, as generate does
-        held_elsewhere = owner > 0 and owner != os.getpid() and pid_alive(owner)
-    if held_elsewhere:
-        handle.close()
-        who = f" (pid {owner})" if owner > 0 and pid_alive(owner) else ""
-        raise RunLockedError(f"another `comani evaluate`{who} is writing {out_dir}; wait for "
-                             "it to finish, or stop it, then rerun")
-    return handle
-
-
-def read_episodes(path: Path) -> list[dict[str, Any]]:
-    """All complete records; a truncated last line (a crash mid-write) is ignored."""
-    if not path.exists():
-        return []
-    lines = path.read_bytes().split(b"\n")
-    records = []
-    for number, line in enumerate(lines, start=1):
-        if not line.strip():
-            continue
-        try:
-            records.append(json.loads(line))
-        except json.JSONDecodeError:
-            if number == len(lines):  # the unterminated tail a crash leaves behind
-                continue
-            raise RecordsCorruptError(
-                f"{path}:{number} is not a JSON record; remove that line to resume the run"
-            ) from None
-    return records
-
-
-def is_error_record(record: Mapping[str, Any]) -> bool:
-    """Whether ``record`` says the episode could not be evaluated (a rerun plays it again)."""
-    return record.get("status") == ERROR_STATUS
+def run_lock(out_dir: Path) -> AbstractContextManager[None]:
+    """One evaluation per run directory: a second one would play the same episodes again
+    (:func:`comani.run_dir.run_lock`: a ``flock`` that ``kill -9`` never leaves behind)."""
+    return shared_run_lock(out_dir, tool="comani evaluate", error=RunLockedError,
+                           lock_name=LOCK_FILE, open_error=write_error)
 
 
 def effective_records(records: Iterable[Mapping[str, Any]]) -> dict[EpisodeKey, Any]:
@@ -341,100 +270,6 @@ def done_keys(records: Iterable[Mapping[str, Any]]) -> set[EpisodeKey]:
     """Episodes that have a result (error records are not done: a rerun plays them)."""
     return {key for key, record in effective_records(records).items()
             if not is_error_record(record)}
-
-
-class EpisodeWriter:
-    """Appends one record per line and makes it durable before the next episode starts."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        try:
-            _drop_unterminated_tail(path)
-            self._handle = _open_for_append(path)
-        except OSError as exc:
-            raise _write_error(exc, path) from None
-        self.written = 0
-
-    def append(self, record: Mapping[str, Any]) -> None:
-        """Write one line durably, or raise :class:`DiskFullError` leaving the file as it was."""
-        line = json.dumps(_finite(record), allow_nan=False, default=_json_default)
-        size = os.fstat(self._handle.fileno()).st_size
-        try:
-            self._handle.write(line + "\n")
-            self._handle.flush()
-            os.fsync(self._handle.fileno())
-        except OSError as exc:
-            self._cut_back_to(size)
-            raise _write_error(exc, self.path, self.written) from None
-        self.written += 1
-
-    def _cut_back_to(self, size: int) -> None:
-        """Drop a partly written line (and anything buffered), so the file ends on a record."""
-        with suppress(OSError):  # the buffered rest of the line is what we are dropping
-            self._handle.close()
-        with open(self.path, "r+b") as handle:
-            handle.truncate(size)
-        self._handle = _open_for_append(self.path)
-
-    def close(self) -> None:
-        self._handle.close()
-
-    def __enter__(self) -> EpisodeWriter:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-
-def _open_for_append(path: Path) -> IO[str]:
-    return open(path, "a", encoding="utf-8")
-
-
-def _write_error(exc: OSError, path: Path, written: int | None = None) -> ValueError | OSError:
-    """A full disk or a read-only directory as one line naming the path; others unchanged."""
-    kept = ("" if written is None else
-            f"; the {written} episode(s) recorded before are kept, rerun the same command to "
-            "resume")
-    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
-        return DiskFullError(f"no space left on {path.parent} (writing {path.name}); free some "
-                             f"space{kept or ', then rerun'}")
-    if exc.errno in (errno.EACCES, errno.EROFS, errno.EPERM):
-        return PermissionError(f"cannot write {path} ({exc.strerror}); pass another --out")
-    return exc
-
-
-def _drop_unterminated_tail(path: Path) -> None:
-    """Cut a partial last line off, so the next record does not get glued onto it."""
-    if not path.exists() or path.stat().st_size == 0:
-        return
-    data = path.read_bytes()
-    if data.endswith(b"\n"):
-        return
-    with open(path, "r+b") as handle:
-        handle.truncate(data.rfind(b"\n") + 1)
-
-
-def _finite(value: Any) -> Any:
-    """NaN and inf become null: strict JSON, readable by every tool (a NaN policy's progress)."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, Mapping):
-        return {key: _finite(item) for key, item in value.items()}
-    if isinstance(value, list | tuple):
-        return [_finite(item) for item in value]
-    return value
-
-
-def _json_default(value: Any) -> Any:
-    """numpy scalars and arrays, enums and paths, which EpisodeResult dicts may contain."""
-    if hasattr(value, "tolist"):
-        return _finite(value.tolist())
-    if hasattr(value, "value"):
-        return value.value
-    if isinstance(value, os.PathLike):
-        return os.fspath(value)
-    raise TypeError(f"cannot write {type(value).__name__} to a JSON record")
-
 
 
 def comparable(record: Any, ignore: frozenset[str] = VOLATILE_FIELDS) -> Any:

@@ -259,7 +259,7 @@ def _run_subtask(episode: _Episode, policy: Policy, index: int, last: bool, swit
         for i, act in enumerate(chunk):
             episode.step(act, policy_out)
             if delay and len(chunk) - 1 - i == delay:  # perceived now, seen at the next call
-                episode.env.perception.capture(episode.env)
+                episode.env.capture_entity_points()
             # ES advances on the goal; SS only ends the episode on it (termination, not switching).
             if episode.held(index) and (switch is Switch.ES or last):
                 return "goal", None
@@ -294,9 +294,10 @@ def run_episode(env: Any, policy: Policy, task: Task, init_index: int, *,
     # or without a recorder: their tracks depend on the cadence, which datasets share.
     env.set_observation_keys(keys - TRACKED_POINT_KEYS if recorder is not None else PROPRIO_KEYS)
     if perception is not None:
+        from comani.sim.perception import perception_from_spec
         from comani.sim.perception_spec import parse_perception
 
-        env.set_perception(parse_perception(perception).build())
+        env.set_perception(perception_from_spec(parse_perception(perception)))
     total_budget = max_steps or step_budget(task)
     records: list[SubtaskRecord] = []
     switches: list[SwitchEvent] = []

@@ -13,10 +13,12 @@ from __future__ import annotations
 import json
 import re
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from comani.evaluation.request import EvaluationRequest
+from comani.progress import ProgressFactory, resolve_progress
 from comani.sim.perception_spec import DEFAULT_SPEC, PerceptionSpec, parse_perception
 
 #: The settings swept when none are given (the issue's stress list).
@@ -60,17 +62,27 @@ def sweep_specs(settings: Sequence[str]) -> list[PerceptionSpec]:
 
 
 def sweep(policy: str, suite: str, settings: Sequence[str], out_dir: str | Path, *,
-          evaluate: Callable[..., Any] | None = None, plot: bool = True,
-          **evaluate_kwargs: Any) -> list[SweepRow]:
-    """Evaluate every setting (resuming what is done), then compare each with the clean run."""
-    from comani.evaluation.runner import evaluate as run_evaluation
+          evaluate: Callable[[EvaluationRequest], Any] | None = None, plot: bool = True,
+          progress: bool | ProgressFactory | None = None, **request_options: Any
+          ) -> list[SweepRow]:
+    """Evaluate every setting (resuming what is done), then compare each with the clean run.
+
+    ``request_options`` are :class:`EvaluationRequest`'s (checked once, before any run); each
+    setting's run is that request with its own ``out_dir`` and ``perception``. ``evaluate``
+    plays one request (default :func:`comani.evaluation.runner.evaluate_request`).
+    """
+    from comani.evaluation.runner import evaluate_request
 
     specs = sweep_specs(settings)
     out = Path(out_dir)
-    evaluate = evaluate or run_evaluation
+    base = EvaluationRequest(policy, suite, **request_options)
+    bars = resolve_progress(progress)
     for spec in specs:
-        evaluate(policy, suite, out_dir=out / run_slug(spec.name), perception=spec.name,
-                 **evaluate_kwargs)
+        request = replace(base, out_dir=out / run_slug(spec.name), perception=spec.name)
+        if evaluate is None:
+            evaluate_request(request, progress=bars)
+        else:
+            evaluate(request)
     rows = compare_settings(out, specs)
     out.mkdir(parents=True, exist_ok=True)
     (out / "sweep.json").write_text(json.dumps([asdict(r) for r in rows], indent=1) + "\n")

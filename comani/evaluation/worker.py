@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from comani.errors import CoManiError
 from comani.evaluation.errors import InfrastructureError, PolicyTimeoutError
 from comani.evaluation.records import ERROR_STATUS, REPLAYS_DIR, DiskFullError
 from comani.importing import load_target
@@ -36,7 +37,7 @@ REPLAY_KEYS = frozenset({"rgb", "cam_extrinsics", "actor_points", "patient_point
                          "target_points"})
 
 
-class EvaluationError(ValueError):
+class EvaluationError(CoManiError, ValueError):
     """The run cannot go on (bad options, a policy or env that cannot be built)."""
 
 
@@ -99,7 +100,7 @@ class EpisodeWorker:
             self._build_env()
 
     def _build_policy(self) -> None:
-        from policies.registry import make_policy
+        from comani.policy_registry import make_policy
 
         config = self.config
         try:
@@ -120,8 +121,9 @@ class EpisodeWorker:
         config = self.config
         keys = frozenset(getattr(self._player, "observation_keys", ()))
         try:
+            # which observations each step carries is the rollout's to decide (run_episode)
             self._env = _callable(config.env_factory)(
-                config.suite, camera=bool(keys - PROPRIO_KEYS), image_size=config.image_size,
+                config.suite, image_size=config.image_size,
                 control=getattr(self._player, "control", "absolute"), seed=config.seed)
         except Exception as exc:
             raise EvaluationError(f"could not build the {config.suite} environment: "

@@ -5,7 +5,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from comani.experts.scripted import ENTITY_BOXES, ScriptedExpert, Segment
+from comani.experts.grasps import ENTITY_BOXES
+from comani.experts.scripted import ScriptedExpert, Segment
 
 
 def make_policy(checkpoint: str | None = None, variant: str | None = None,

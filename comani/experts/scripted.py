@@ -3,6 +3,8 @@
 They read only what any policy may read (``object_poses``, ``eef_pos``/``eef_quat``,
 ``knob_angle``; never ``env.geometry``) plus per-entity collision boxes measured once from the
 simulator (:data:`ENTITY_BOXES`; ``tests/test_experts.py`` checks them against the model).
+This module is the segment machine and the plans; the grasp tables and object geometry are
+in :mod:`comani.experts.grasps`, sweep path planning in :mod:`comani.experts.sweep_paths`.
 
 A subtask is a fixed sequence of *segments* (approach, grasp, carry, release, ...). Each segment
 is planned from the observation at the moment it starts, relative to one object (MimicGen's
@@ -14,8 +16,6 @@ into source segments, and ``progress`` is the current phase's position in the pl
 
 from __future__ import annotations
 
-import heapq
-import itertools
 from collections.abc import Generator, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -24,71 +24,36 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from comani.checkers.predicates import box_center, box_corners
-from comani.checkers.thresholds import THRESHOLDS
+from comani.experts.grasps import (
+    ENTITY_BOXES,
+    GRASPS,
+    KNOB_ACROSS_AXIS,
+    KNOB_HANDLE,
+    closest_heading,
+    footprint_clearance,
+    grasp_pose,
+    grip_heading,
+    half_along,
+    nominal_hang,
+    object_poses,
+)
 from comani.experts.motion import (
     GRIPPER_CLOSED,
     GRIPPER_OPEN,
     hold,
     line,
     tcp_rotation,
+    tcp_yaw,
     top_down,
 )
-from comani.sim.state import EntityGeometry, Pose
+from comani.experts.sweep_paths import (
+    nearest_right_of_spot,
+    push_path,
+    right_of_spares,
+)
+from comani.sim.state import Pose
 from comani.tasks.registry import Subtask
 from comani.tasks.vocabulary import Action, Entity, Modifier
-
-
-def _box(center: tuple[float, float, float], half: tuple[float, float, float]) -> EntityGeometry:
-    return EntityGeometry(np.array(center), np.array(half))
-
-
-#: Collision boxes (body frame) measured from the compiled CoMani model (entity_geometry).
-ENTITY_BOXES: dict[Entity, EntityGeometry] = {
-    Entity.BOWL: _box((0.0, 0.0, 0.027), (0.054, 0.054, 0.025)),
-    Entity.PLATE: _box((0.001, 0.0, 0.007), (0.069, 0.069, 0.009)),
-    Entity.STOVE: _box((0.15, 0.0, 0.003), (0.095, 0.095, 0.023)),
-    Entity.WOODEN_CABINET: _box((0.004, 0.001, 0.114), (0.127, 0.111, 0.109)),
-    Entity.CREAM_CHEESE: _box((0.0, 0.0, 0.0), (0.041, 0.021, 0.009)),
-    Entity.WINE_BOTTLE: _box((0.001, 0.0, 0.08), (0.021, 0.022, 0.078)),
-    Entity.STOVE_KNOB: _box((0.001, 0.004, 0.025), (0.048, 0.048, 0.025)),
-}
-
-
-@dataclass(frozen=True)
-class GraspSpec:
-    """Where to hold an object, in its body frame."""
-
-    #: TCP height above the body origin at the grasp.
-    height: float
-    #: A rim pinch: the radius of the rim wall's flat facets and their body-frame headings
-    #: (rad). The fingers straddle the facet facing ``RIM_GRASP_SIDE``, opening along its
-    #: normal, so the pads lie flat on one facet.
-    rim_radius: float = 0.0
-    rim_facets: tuple[float, ...] = ()
-    #: Body axis the fingers must close across (None: round, any heading).
-    across_axis: int | None = None
-
-
-#: World heading of the rim side to pinch: away from the robot (its base is at -x). Near the base
-#: the controller settles up to ~4 cm short in x; radially that only shifts the pinch.
-RIM_GRASP_SIDE = 0.0
-
-GRASPS: dict[Entity, GraspSpec] = {
-    # The bowl (10.8 cm) is wider than the Panda's 8 cm opening: pinch its rim wall (17 flat
-    # 19 mm facets and a narrow filler, measured from the compiled model) squarely on one facet
-    # and low, the pads wholly on the 2.6 mm wall: pads straddling two facets or riding its top
-    # edge let the light bowl (6 g) tilt out of the pinch as it is lifted.
-    Entity.BOWL: GraspSpec(height=0.030, rim_radius=0.0471, rim_facets=tuple(np.radians([
-        2.3, 22.9, 43.5, 64.0, 90.1, 111.5, 132.3, 153.4, 174.4, -165.2, -144.3, -123.1,
-        -102.4, -81.5, -60.4, -39.6, -18.2]))),
-    Entity.CREAM_CHEESE: GraspSpec(height=0.004, across_axis=1),
-    # The fingers reach 5.5 cm below the palm and the bottle is 15.8 cm tall: grasp high.
-    Entity.WINE_BOTTLE: GraspSpec(height=0.112),
-}
-
-#: Knob handle centre in the knob body frame, and the body axis its narrow side lies along.
-KNOB_HANDLE = np.array([0.0014, 0.0174, 0.032])
-KNOB_ACROSS_AXIS = 0
 
 #: Motion speeds, metres per 20 Hz control step (0.32 m/s travel, 0.1 m/s near objects).
 TRAVEL_STEP = 0.016
@@ -136,34 +101,8 @@ PUSH_HEIGHT: dict[Entity, float] = {Entity.BOWL: 0.022, Entity.CREAM_CHEESE: 0.0
 PUSH_STANDOFF = 0.025
 #: How far past the patient's near face the pusher is commanded (the controller's spring).
 PUSH_LEAD = 0.035
-#: A "right of" sweep pushes to the nearest spot the checker accepts with this much to spare on
-#: every bound (pushing stops within PUSH_TOLERANCE and the object slides on a little), searched
-#: on a grid of this step: the shortest push, where a put's spot (deep in the lane) would make it
-#: detour round the front-row objects and the knob.
-SWEEP_GOAL_MARGIN = 0.03
-SWEEP_GOAL_GRID = 0.01
-#: ... and trades push length for up to this much more margin, metre for metre (a pushed box
-#: turns and drifts sideways by a few centimetres).
-SWEEP_GOAL_EXTRA_MARGIN = 0.04
 #: Half the thickness of the closed fingers in the push direction.
 FINGER_HALF_WIDTH = 0.012
-#: Table area the push planner may use (x range, y range), its grid step, and the clearance
-#: it keeps between the pushed object and every other object.
-PUSH_AREA = ((-0.33, 0.30), (-0.52, 0.52))
-#: Footprint radius of each pushable patient (the bowl is round, the cheese a box).
-PUSH_RADIUS: dict[Entity, float] = {Entity.BOWL: 0.056, Entity.CREAM_CHEESE: 0.046}
-#: Objects a push must never touch even when the movable ones wall the patient in.
-PUSH_FIXTURES = (Entity.STOVE, Entity.STOVE_KNOB, Entity.WOODEN_CABINET, Entity.PLATE)
-PUSH_GRID = 0.015
-PUSH_MARGIN = 0.012
-#: ... and the clearance a push path (and the straight push a goal is picked for) keeps where
-#: it can: a pushed box drifts sideways by a few centimetres, and one that grazes an object is
-#: deflected along it (the plate steered the cheese away from the stove).
-PUSH_PATH_MARGIN = 0.035
-#: ... unless that makes the path longer than this (a detour costs its own turns and drift).
-PUSH_ROOMY_DETOUR = 0.10
-#: ... except within this distance of the path's start and goal.
-PUSH_END_ZONE = 0.04
 #: Pushing: how far ahead on the leg the pusher aims, the turn (rad) beyond which it goes round
 #: to re-approach, and the height it hovers at while doing so.
 PUSH_LOOKAHEAD = 0.05
@@ -215,40 +154,9 @@ class Segment:
                 else None, "start": self.start, "end": self.end}
 
 
-def object_poses(obs: Mapping[str, Any]) -> dict[Entity, Pose]:
-    names = [str(n) for n in obs["object_names"]]
-    return {Entity(n): Pose.from_list(p) for n, p in zip(names, obs["object_poses"], strict=True)}
-
-
-def _yaw_of(pose: Pose) -> float:
-    rot = Rotation.from_quat(pose.quat, scalar_first=True).as_matrix()
-    return float(np.arctan2(rot[1, 0], rot[0, 0]))
-
-
-def _closest_heading(candidates: list[float], reference: float) -> float:
-    """The candidate heading nearest ``reference`` (mod 2 pi), returned near ``reference``."""
-    def wrap(a: float) -> float:
-        return float(np.remainder(a - reference + np.pi, 2 * np.pi) - np.pi)
-    best = min(candidates, key=lambda a: abs(wrap(a)))
-    return reference + wrap(best)
-
-
-def _grip_heading(axis_world: np.ndarray, reference: float) -> float:
-    """A top-down TCP heading whose finger-opening axis lies along ``axis_world`` (xy)."""
-    # top_down(yaw) opens the fingers along (sin yaw, -cos yaw).
-    base = float(np.arctan2(-axis_world[0], axis_world[1])) + np.pi
-    return _closest_heading([base, base + np.pi], reference)
-
-
 def _opening(obs: Mapping[str, Any]) -> float:
     """The observed fingertip distance (m)."""
     return float(np.ravel(obs["gripper_opening"])[0])
-
-
-def _nominal_hang(patient: Entity) -> float:
-    """How far the held object's bottom is below the TCP when gripped as planned."""
-    box = ENTITY_BOXES[patient]
-    return GRASPS[patient].height - float(box.center[2] - box.half_extents[2])
 
 
 def _raised(point: np.ndarray, height: float) -> np.ndarray:
@@ -345,24 +253,6 @@ class ScriptedExpert:
         return self._put(obs, graph.patient, graph.target, graph.modifier)
 
     # ------------------------------------------------------------------ geometry
-    def _grasp_pose(self, obs: Mapping[str, Any], patient: Entity) -> tuple[np.ndarray, float]:
-        pose = object_poses(obs)[patient]
-        spec = GRASPS[patient]
-        point = pose.pos + np.array([0.0, 0.0, spec.height])
-        reference = float(tcp_yaw_of(obs))
-        if spec.rim_facets:
-            yaw = _yaw_of(pose)
-            facet = _closest_heading([yaw + f for f in spec.rim_facets], RIM_GRASP_SIDE)
-            radial = np.array([np.cos(facet), np.sin(facet)])
-            point[:2] += spec.rim_radius * radial
-            heading = _grip_heading(radial, reference)
-        elif spec.across_axis is not None:
-            axis = Rotation.from_quat(pose.quat, scalar_first=True).as_matrix()[:, spec.across_axis]
-            heading = _grip_heading(axis, reference)
-        else:
-            heading = _closest_heading([0.0, np.pi], reference)
-        return point, heading
-
     def _placement(self, obs: Mapping[str, Any], patient: Entity, target: Entity,
                    modifier: Modifier) -> np.ndarray:
         """Where the patient's body origin should end up."""
@@ -390,7 +280,7 @@ class ScriptedExpert:
         for gap in np.arange(RIGHT_GAP, 0.17, 0.01):
             y = edge - near_side - gap
             for x in np.linspace(x_lo - 0.04, x_hi + 0.04, 13):
-                clearance = min(_clearance(np.array([x, y]), poses[e], ENTITY_BOXES[e])
+                clearance = min(footprint_clearance(np.array([x, y]), poses[e], ENTITY_BOXES[e])
                                 for e in others) - radius
                 score = min(clearance, 0.03) - 0.1 * abs(x - 0.5 * (x_lo + x_hi)) - 0.05 * gap
                 if score > best_score:
@@ -466,11 +356,12 @@ class ScriptedExpert:
     def _put(self, obs: Mapping[str, Any], patient: Entity, target: Entity,
              modifier: Modifier) -> Generator:
         for _attempt in range(GRASP_RETRIES + 1):
-            grasp, heading = self._grasp_pose(obs, patient)
+            destination = self._placement(obs, patient, target, modifier)[:2]
+            grasp, heading = grasp_pose(obs, patient, held_at=(destination,))
             obs = yield from self._reach_grasp(obs, patient, grasp, heading)
             start_z = object_poses(obs)[patient].pos[2]
             place = self._placement(obs, patient, target, modifier)
-            carry_z = self._carry_height(obs, patient, target, place, _nominal_hang(patient))
+            carry_z = self._carry_height(obs, patient, target, place, nominal_hang(patient))
             lift = np.array([*grasp[:2], carry_z])
             obs = yield "lift", patient, self._move(obs, lift, heading, GRIPPER_CLOSED,
                                                     FINE_STEP, careful_at="start")
@@ -489,7 +380,7 @@ class ScriptedExpert:
         offset = tcp - held.pos  # object-centric: hold where we gripped
         place = self._placement(obs, patient, target, modifier)
         hang = max(tcp[2] - float(box_corners(held, ENTITY_BOXES[patient])[:, 2].min()),
-                   _nominal_hang(patient))
+                   nominal_hang(patient))
         carry_z = max(self._carry_height(obs, patient, target, place, hang), lift[2])
         if carry_z - tcp[2] > REACH_TOLERANCE:
             up = np.array([*tcp[:2], carry_z])
@@ -534,7 +425,7 @@ class ScriptedExpert:
         path = np.linspace(start, place[:2], 20)
         near = [e for e in ENTITY_BOXES if e is not patient and e in (target, *[
             o for o in ENTITY_BOXES
-            if min(_clearance(p, poses[o], ENTITY_BOXES[o]) for p in path) < radius])]
+            if min(footprint_clearance(p, poses[o], ENTITY_BOXES[o]) for p in path) < radius])]
         tallest = max(float(box_corners(poses[e], ENTITY_BOXES[e])[:, 2].max()) for e in near)
         return max(tallest, place[2]) + hang + CARRY_CLEARANCE
 
@@ -542,7 +433,8 @@ class ScriptedExpert:
         knob = object_poses(obs)[Entity.STOVE_KNOB]
         knob_rot = Rotation.from_quat(knob.quat, scalar_first=True)
         grasp = knob.pos + knob_rot.apply(KNOB_HANDLE)
-        heading = _grip_heading(knob_rot.as_matrix()[:, KNOB_ACROSS_AXIS], tcp_yaw_of(obs))
+        heading = grip_heading(knob_rot.as_matrix()[:, KNOB_ACROSS_AXIS],
+                               tcp_yaw(tcp_rotation(obs)))
         obs = yield "approach", Entity.STOVE_KNOB, self._move(
             obs, _raised(grasp, APPROACH_HEIGHT), heading, GRIPPER_OPEN, TRAVEL_STEP)
         obs = yield from self._settle(obs, "approach", Entity.STOVE_KNOB,
@@ -568,7 +460,7 @@ class ScriptedExpert:
                                                  final, GRIPPER_OPEN, 15)
 
     def _turn_object(self, obs: Mapping[str, Any], patient: Entity) -> Generator:
-        grasp, heading = self._grasp_pose(obs, patient)
+        grasp, heading = grasp_pose(obs, patient)
         obs = yield from self._reach_grasp(obs, patient, grasp, heading)
         up = _raised(grasp, TURN_LIFT)
         obs = yield "lift", patient, self._move(obs, up, heading, GRIPPER_CLOSED, FINE_STEP)
@@ -611,7 +503,7 @@ class ScriptedExpert:
             direction = carrot - pose.pos[:2]
             direction = direction / max(float(np.linalg.norm(direction)), 1e-9)
             lead = min(PUSH_LEAD, length - along + PUSH_TOLERANCE)
-            pusher = pose.pos[:2] - direction * (_half_along(pose, patient, direction)
+            pusher = pose.pos[:2] - direction * (half_along(pose, patient, direction)
                                                  + FINGER_HALF_WIDTH - lead)
             obs = yield "push", target, hold(np.array([*pusher, push_z]), top_down(heading),
                                              GRIPPER_CLOSED, PUSH_CHUNK)
@@ -630,13 +522,13 @@ class ScriptedExpert:
             return True
         if modifier is not Modifier.RIGHT:
             return False
-        spares = _right_of_spares(here[None], poses, target)
+        spares = right_of_spares(here[None], poses, target)
         return min(float(spare[0]) for spare in spares) >= PUSH_ACCEPT_SPARE
 
     def _sweep(self, obs: Mapping[str, Any], patient: Entity, target: Entity,
                modifier: Modifier) -> Generator:
         if modifier is Modifier.RIGHT:
-            goal = _nearest_right_of_spot(object_poses(obs), patient, target)
+            goal = nearest_right_of_spot(object_poses(obs), patient, target)
         else:
             goal = self._placement(obs, patient, target, modifier)[:2]
         table_z = object_poses(obs)[patient].pos[2] - float(
@@ -644,14 +536,14 @@ class ScriptedExpert:
         push_z = table_z + PUSH_HEIGHT[patient]
         reach = float(ENTITY_BOXES[patient].half_extents[:2].max()) + PUSH_STANDOFF
         leg = np.array([0.0, -1.0])
-        heading = _closest_heading([0.0, np.pi], tcp_yaw_of(obs))
+        heading = closest_heading([0.0, np.pi], tcp_yaw(tcp_rotation(obs)))
         direction: np.ndarray | None = None
         backing: np.ndarray | None = None
         for _plan in range(PUSH_REPLANS + 1):
             if self._swept_far_enough(obs, patient, target, modifier, goal):
                 break
             here = object_poses(obs)[patient].pos[:2]
-            for leg_end in _push_path(here, goal, object_poses(obs), patient):
+            for leg_end in push_path(here, goal, object_poses(obs), patient):
                 leg_start = object_poses(obs)[patient].pos[:2].copy()
                 length = float(np.linalg.norm(leg_end - leg_start))
                 if length < PUSH_TOLERANCE:
@@ -701,169 +593,4 @@ class ScriptedExpert:
                                                    GRIPPER_STEPS))
 
 
-def tcp_yaw_of(obs: Mapping[str, Any]) -> float:
-    """Heading of the observed TCP (the reference for choosing among symmetric grasps)."""
-    x_axis = tcp_rotation(obs).as_matrix()[:, 0]
-    return float(np.arctan2(x_axis[1], x_axis[0]))
-
-
-def _clearance(point: np.ndarray, pose: Pose, box: EntityGeometry) -> float:
-    """Distance in the table plane from ``point`` to an object's (rotated) footprint."""
-    rot = Rotation.from_quat(pose.quat, scalar_first=True).as_matrix()
-    local = rot.T @ (np.array([*point, pose.pos[2]]) - pose.pos) - box.center
-    outside = np.maximum(np.abs(local[:2]) - box.half_extents[:2], 0.0)
-    return float(np.linalg.norm(outside))
-
-
-def _nearest_right_of_spot(poses: dict[Entity, Pose], patient: Entity, target: Entity
-                           ) -> np.ndarray:
-    """The table spot nearest the patient where "patient right of target" holds with
-    ``SWEEP_GOAL_MARGIN`` to spare and the patient touches nothing else (push clearance)."""
-    corners = box_corners(poses[target], ENTITY_BOXES[target])
-    edge, x_lo, x_hi = corners[:, 1].min(), corners[:, 0].min(), corners[:, 0].max()
-    margin, step = SWEEP_GOAL_MARGIN, SWEEP_GOAL_GRID
-    ys = np.arange(edge - THRESHOLDS.right_min_margin - margin,
-                   edge - THRESHOLDS.right_max_distance + margin, -step)
-    xs = np.arange(x_lo - THRESHOLDS.right_x_slack + margin,
-                   x_hi + THRESHOLDS.right_x_slack - margin + 1e-9, step)
-    grid = np.stack(np.meshgrid(xs, ys), axis=-1).reshape(-1, 2)
-    here = box_center(poses[patient], ENTITY_BOXES[patient])[:2]
-    cost = np.linalg.norm(grid - here, axis=1) - sum(
-        np.minimum(spare - margin, SWEEP_GOAL_EXTRA_MARGIN)
-        for spare in _right_of_spares(grid, poses, target))
-    others = [e for e in ENTITY_BOXES if e is not patient]
-    spots = [spot for spot in grid[np.argsort(cost)] if _is_free(spot, poses, patient, others)]
-    if not spots:
-        raise RuntimeError(f"no free table spot right of the {target.phrase} for the "
-                           f"{patient.phrase}: every candidate touches another object")
-    # Prefer one straight push (a detour's turn costs a re-approach and drifts the object),
-    # roomy if one is.
-    straight = (spot for margin in (PUSH_PATH_MARGIN, PUSH_MARGIN) for spot in spots
-                if _is_clear_line(here, spot, poses, patient, others, ends=(here, spot),
-                                  margin=margin))
-    return next(straight, spots[0])
-
-
-def _right_of_spares(points: np.ndarray, poses: dict[Entity, Pose], target: Entity
-                     ) -> tuple[np.ndarray, np.ndarray]:
-    """How far inside the "right of target" checker's x (depth) and y bounds each centre of
-    ``points`` (N, 2) lies; negative: outside."""
-    corners = box_corners(poses[target], ENTITY_BOXES[target])
-    edge, x_lo, x_hi = corners[:, 1].min(), corners[:, 0].min(), corners[:, 0].max()
-    beyond = edge - points[:, 1]
-    spare_y = np.minimum(beyond - THRESHOLDS.right_min_margin,
-                         THRESHOLDS.right_max_distance - beyond)
-    spare_x = np.minimum(points[:, 0] - (x_lo - THRESHOLDS.right_x_slack),
-                         x_hi + THRESHOLDS.right_x_slack - points[:, 0])
-    return spare_x, spare_y
-
-
-def _is_free(point: np.ndarray, poses: dict[Entity, Pose], patient: Entity,
-             others: list[Entity], ends: tuple[np.ndarray, ...] = (),
-             margin: float = PUSH_MARGIN) -> bool:
-    """The pushed patient centred at ``point`` keeps ``margin`` from every one of ``others``
-    (anywhere within ``PUSH_END_ZONE`` of ``ends`` it may come closer)."""
-    if any(np.linalg.norm(point - end) < PUSH_END_ZONE for end in ends):
-        return True
-    room = PUSH_RADIUS[patient] + margin
-    return all(_clearance(point, poses[e], ENTITY_BOXES[e]) >= room for e in others)
-
-
-def _is_clear_line(a: np.ndarray, b: np.ndarray, poses: dict[Entity, Pose], patient: Entity,
-                   others: list[Entity], ends: tuple[np.ndarray, ...],
-                   margin: float = PUSH_MARGIN) -> bool:
-    """Pushing the patient straight from ``a`` to ``b`` keeps ``margin`` from ``others``."""
-    n = max(int(np.linalg.norm(b - a) / (PUSH_GRID / 2)), 2)
-    return all(_is_free(p, poses, patient, others, ends, margin)
-               for p in np.linspace(a, b, n)[1:-1])
-
-
-def _half_along(pose: Pose, entity: Entity, direction: np.ndarray) -> float:
-    """Half the extent of an object's footprint along a horizontal ``direction``."""
-    rot = Rotation.from_quat(pose.quat, scalar_first=True).as_matrix()
-    local = rot.T @ np.array([*direction, 0.0])
-    return float(np.abs(local[:2]) @ ENTITY_BOXES[entity].half_extents[:2])
-
-
-def _push_path(start: np.ndarray, goal: np.ndarray, poses: dict[Entity, Pose],
-               patient: Entity) -> list[np.ndarray]:
-    """Waypoints (after ``start``) for pushing the patient to ``goal``: a shortest path on a
-    table grid that keeps ``PUSH_MARGIN`` from every other object, shortcut to the fewest
-    straight legs; one keeping ``PUSH_PATH_MARGIN`` if that is at most ``PUSH_ROOMY_DETOUR``
-    longer. When the movable objects wall the patient in, it may nudge them (only fixtures are
-    then avoided)."""
-    everything = [e for e in ENTITY_BOXES if e is not patient]
-    tight = _grid_path(start, goal, poses, patient, everything, PUSH_MARGIN)
-    if tight is None:
-        fixtures = [e for e in PUSH_FIXTURES if e is not patient]
-        tight = _grid_path(start, goal, poses, patient, fixtures, PUSH_MARGIN)
-        return [goal] if tight is None else tight  # walled in: push straight, let it be judged
-    roomy = _grid_path(start, goal, poses, patient, everything, PUSH_PATH_MARGIN)
-    if roomy is not None and (_path_length(start, roomy)
-                              <= _path_length(start, tight) + PUSH_ROOMY_DETOUR):
-        return roomy
-    return tight
-
-
-def _path_length(start: np.ndarray, waypoints: list[np.ndarray]) -> float:
-    """Length of the push path from ``start`` through ``waypoints``."""
-    points = np.array([start, *waypoints])
-    return float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum())
-
-
-def _grid_path(start: np.ndarray, goal: np.ndarray, poses: dict[Entity, Pose],
-               patient: Entity, others: list[Entity], margin: float
-               ) -> list[np.ndarray] | None:
-    xs = np.arange(PUSH_AREA[0][0], PUSH_AREA[0][1] + 1e-9, PUSH_GRID)
-    ys = np.arange(PUSH_AREA[1][0], PUSH_AREA[1][1] + 1e-9, PUSH_GRID)
-    ends = (start, goal)  # the ends may sit closer to a neighbour (the goal hugs its target)
-
-    def free(point: np.ndarray) -> bool:
-        return _is_free(point, poses, patient, others, ends, margin)
-
-    def visible(a: np.ndarray, b: np.ndarray) -> bool:
-        return _is_clear_line(a, b, poses, patient, others, ends, margin)
-
-    if visible(start, goal):
-        return [goal]
-    grid = np.array([[free(np.array([x, y])) for y in ys] for x in xs])
-    def cell(p: np.ndarray) -> tuple[int, int]:
-        return (int(np.clip(round((p[0] - xs[0]) / PUSH_GRID), 0, len(xs) - 1)),
-                int(np.clip(round((p[1] - ys[0]) / PUSH_GRID), 0, len(ys) - 1)))
-
-    source, sink = cell(start), cell(goal)
-    grid[source] = grid[sink] = True
-    # Dijkstra over the 8-connected grid.
-    best = {source: 0.0}
-    parent: dict[tuple[int, int], tuple[int, int]] = {}
-    frontier = [(0.0, source)]
-    while frontier:
-        cost, node = heapq.heappop(frontier)
-        if node == sink:
-            break
-        if cost > best[node]:
-            continue
-        for dx, dy in itertools.product((-1, 0, 1), repeat=2):
-            nxt = (node[0] + dx, node[1] + dy)
-            if (dx, dy) == (0, 0) or not (0 <= nxt[0] < len(xs) and 0 <= nxt[1] < len(ys)):
-                continue
-            if not grid[nxt]:
-                continue
-            new = cost + float(np.hypot(dx, dy))
-            if new < best.get(nxt, np.inf):
-                best[nxt], parent[nxt] = new, node
-                heapq.heappush(frontier, (new, nxt))
-    if sink not in best:
-        return None
-    cells = [sink]
-    while cells[-1] != source:
-        cells.append(parent[cells[-1]])
-    points = [start, *[np.array([xs[i], ys[j]]) for i, j in reversed(cells[1:-1])], goal]
-    # Shortcut: from each kept point jump to the farthest visible one.
-    legs, here = [], 0
-    while here < len(points) - 1:
-        jump = next(k for k in range(len(points) - 1, here, -1)
-                    if k == here + 1 or visible(points[here], points[k]))
-        legs.append(points[jump])
-        here = jump
-    return legs
+__all__ = ["ENTITY_BOXES", "GRASPS", "ScriptedExpert", "Segment"]

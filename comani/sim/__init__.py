@@ -3,7 +3,7 @@
 
 ``from comani.sim import make_env, CoManiEnv`` is the entry point (see docs/sim.md). The heavy
 imports (mujoco, robosuite) happen on first use, so ``comani.sim.state`` and
-``comani.sim.keypoints`` stay importable without a simulator.
+``comani.sim.gripper_keypoints`` stay importable without a simulator.
 """
 
 from __future__ import annotations

@@ -12,17 +12,15 @@ real camera would see.
 
 from __future__ import annotations
 
+import atexit
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import mujoco
 import numpy as np
 
 from comani.sim.perception_spec import CAMERA_ALIASES
-from comani.sim.scene import DEFAULT_CAMERA
-
-if TYPE_CHECKING:
-    from comani.sim.env import CoManiEnv
+from comani.sim.robosuite_model import DEFAULT_CAMERA, MAX_RENDER_SIZE
 
 #: MuJoCo camera axes (x right, y up, looking along -z) -> OpenCV axes (x right, y down, +z).
 MUJOCO_TO_OPENCV = np.diag([1.0, -1.0, -1.0])
@@ -72,25 +70,6 @@ class CameraModel:
         x = (cols + 0.5 - cx) / fx * z
         y = (rows + 0.5 - cy) / fy * z
         return np.stack([x, y, z], axis=1)
-
-
-def camera_model(env: CoManiEnv, width: int | None = None, height: int | None = None,
-                 camera: str = DEFAULT_CAMERA) -> CameraModel:
-    width = int(width or env.image_size)
-    height = int(height or env.image_size)
-    camera = CAMERA_ALIASES.get(camera, camera)
-    cam = mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
-    if cam < 0:
-        names = sorted({*CAMERA_ALIASES, *(mujoco.mj_id2name(env.model, mujoco.mjtObj.mjOBJ_CAMERA,
-                                                            i) for i in range(env.model.ncam))})
-        raise ValueError(f"camera {camera!r} is not in the model; choose one of {', '.join(names)}")
-    fovy = np.deg2rad(env.model.cam_fovy[cam])
-    focal = 0.5 * height / np.tan(0.5 * fovy)
-    intrinsics = np.array([[focal, 0.0, width / 2], [0.0, focal, height / 2], [0.0, 0.0, 1.0]])
-    extrinsics = np.eye(4)
-    extrinsics[:3, :3] = env.data.cam_xmat[cam].reshape(3, 3) @ MUJOCO_TO_OPENCV
-    extrinsics[:3, 3] = env.data.cam_xpos[cam]
-    return CameraModel(intrinsics, extrinsics, width, height)
 
 
 @dataclass
@@ -149,33 +128,99 @@ def depth_and_segmentation(renderer: mujoco.Renderer) -> tuple[np.ndarray, np.nd
     return np.flipud(_metric_depth(depth, renderer._model)), np.flipud(geom_ids)
 
 
-def render_frame(env: CoManiEnv, images: frozenset[str], width: int | None = None,
-                 height: int | None = None, camera: str = DEFAULT_CAMERA) -> RenderedFrame:
-    """Render the requested images (``rgb``, ``depth``, ``segmentation``) from one scene update
-    of the model camera ``camera`` (:data:`CAMERA_ALIASES` maps the short names)."""
-    global _OPTION
-    if _OPTION is None:
-        _OPTION = visible_geoms_option()
-    camera = CAMERA_ALIASES.get(camera, camera)
-    model = camera_model(env, width, height, camera)
-    frame = RenderedFrame(model)
-    if not images:
+class FrameSource(Protocol):
+    """What perception renders its frames with (:class:`Cameras`, or a test's stand-in)."""
+
+    def render(self, images: frozenset[str], width: int | None = None,
+               height: int | None = None, camera: str = DEFAULT_CAMERA) -> RenderedFrame:
+        """The requested images of one camera at the current state."""
+
+
+class Cameras:
+    """The compiled model's cameras and the offscreen renderers they draw with.
+
+    One renderer per image size, made on first use and closed by :meth:`close` (or at exit);
+    the env owns one instance and reads it at the state it holds in ``data``.
+    """
+
+    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, geom_owner: np.ndarray,
+                 image_size: int) -> None:
+        self.model, self.data = model, data
+        #: Per geom: the owner id its pixels are labelled with (``ModelIndex.geom_owner``).
+        self.geom_owner = geom_owner
+        self.image_size = int(image_size)
+        self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+
+    def camera_model(self, width: int | None = None, height: int | None = None,
+                     camera: str = DEFAULT_CAMERA) -> CameraModel:
+        """Intrinsics and the current extrinsics of ``camera`` (short or model name)."""
+        width = int(width or self.image_size)
+        height = int(height or self.image_size)
+        camera = CAMERA_ALIASES.get(camera, camera)
+        model = self.model
+        cam = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        if cam < 0:
+            names = sorted({*CAMERA_ALIASES, *(mujoco.mj_id2name(
+                model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(model.ncam))})
+            raise ValueError(f"camera {camera!r} is not in the model; choose one of "
+                             f"{', '.join(names)}")
+        fovy = np.deg2rad(model.cam_fovy[cam])
+        focal = 0.5 * height / np.tan(0.5 * fovy)
+        intrinsics = np.array([[focal, 0.0, width / 2], [0.0, focal, height / 2],
+                               [0.0, 0.0, 1.0]])
+        extrinsics = np.eye(4)
+        extrinsics[:3, :3] = self.data.cam_xmat[cam].reshape(3, 3) @ MUJOCO_TO_OPENCV
+        extrinsics[:3, 3] = self.data.cam_xpos[cam]
+        return CameraModel(intrinsics, extrinsics, width, height)
+
+    def renderer(self, width: int | None = None, height: int | None = None) -> mujoco.Renderer:
+        """The cached offscreen renderer for this image size."""
+        size = (int(height or self.image_size), int(width or self.image_size))
+        if max(size) > MAX_RENDER_SIZE or min(size) < 1:
+            raise ValueError(
+                f"image size {size[1]}x{size[0]} is outside 1..{MAX_RENDER_SIZE} pixels (the "
+                "offscreen buffer is sized in comani.sim.robosuite_model.MAX_RENDER_SIZE)"
+            )
+        if size not in self._renderers:
+            self._renderers[size] = mujoco.Renderer(self.model, height=size[0], width=size[1])
+            if len(self._renderers) == 1:
+                # registered after mujoco's EGL/OSMesa exit hook, so it runs before it: a
+                # renderer freed after the GL display is gone prints errors at exit
+                atexit.register(self.close)
+        return self._renderers[size]
+
+    def render(self, images: frozenset[str], width: int | None = None,
+               height: int | None = None, camera: str = DEFAULT_CAMERA) -> RenderedFrame:
+        """Render the requested images (``rgb``, ``depth``, ``segmentation``) from one scene
+        update of the model camera ``camera`` (:data:`CAMERA_ALIASES` maps the short names)."""
+        global _OPTION
+        if _OPTION is None:
+            _OPTION = visible_geoms_option()
+        camera = CAMERA_ALIASES.get(camera, camera)
+        model = self.camera_model(width, height, camera)
+        frame = RenderedFrame(model)
+        if not images:
+            return frame
+        renderer = self.renderer(model.width, model.height)
+        renderer.update_scene(self.data, camera=camera, scene_option=_OPTION)
+        if "rgb" in images:
+            frame.rgb = renderer.render().copy()
+        if images & {"depth", "segmentation"}:
+            depth, geom_ids = depth_and_segmentation(renderer)
+            far = self.model.stat.extent * self.model.vis.map.zfar
+            depth[depth >= 0.999 * far] = np.inf
+            frame.depth = depth
+            seg = np.zeros(geom_ids.shape, dtype=np.int32)
+            hit = geom_ids >= 0
+            seg[hit] = self.geom_owner[geom_ids[hit]]
+            frame.segmentation = seg
         return frame
-    renderer = env.renderer(model.width, model.height)
-    renderer.update_scene(env.data, camera=camera, scene_option=_OPTION)
-    if "rgb" in images:
-        frame.rgb = renderer.render().copy()
-    if images & {"depth", "segmentation"}:
-        depth, geom_ids = depth_and_segmentation(renderer)
-        far = env.model.stat.extent * env.model.vis.map.zfar
-        depth[depth >= 0.999 * far] = np.inf
-        frame.depth = depth
-        seg = np.zeros(geom_ids.shape, dtype=np.int32)
-        hit = geom_ids >= 0
-        seg[hit] = env.index.geom_owner[geom_ids[hit]]
-        frame.segmentation = seg
-    return frame
 
+    def rgb(self, width: int | None = None, height: int | None = None) -> np.ndarray:
+        """RGB (H, W, 3) uint8 from the default camera."""
+        return self.render(frozenset({"rgb"}), width, height).rgb
 
-def render_rgb(env: CoManiEnv, width: int | None = None, height: int | None = None) -> np.ndarray:
-    return render_frame(env, frozenset({"rgb"}), width, height).rgb
+    def close(self) -> None:
+        for renderer in self._renderers.values():
+            renderer.close()
+        self._renderers.clear()

@@ -6,15 +6,19 @@ observables, rewards and extra ``mj_forward`` calls (robosuite's own ``env.step`
 physics). Observations are built from MuJoCo's arrays directly, and cameras are rendered only
 when a key asks for them.
 
-The public frame of the tool centre point (TCP) is the one of ``comani.sim.keypoints``: z along
-the approach direction, y along the finger-opening direction (towards the left finger). The
-controller's grip site has x along the opening instead, so the env converts between the two;
+The public frame of the tool centre point (TCP) is the one of ``comani.sim.gripper_keypoints``:
+z along the approach direction, y along the finger-opening direction (towards the left finger).
+The controller's grip site has x along the opening instead, so the env converts between the two;
 ``eef_quat`` and the action's orientation are both in the TCP frame.
+
+The env owns the simulation state and decides nothing about what is observed: the caller sets
+the observation keys (:meth:`CoManiEnv.set_observation_keys`); the cameras
+(:class:`comani.sim.camera.Cameras`) render, and perception turns the renders and the world state
+into points (:class:`comani.sim.perception.Perception`, which never sees the env).
 """
 
 from __future__ import annotations
 
-import atexit
 from collections.abc import Iterable
 from typing import Any
 
@@ -22,6 +26,7 @@ import mujoco
 import numpy as np
 
 from comani.protocol import ACTION_DIM, PROPRIO_KEYS
+from comani.sim.camera import Cameras
 from comani.sim.controller import OperationalSpaceController
 from comani.sim.model_index import (
     FINGER_BODIES,
@@ -32,8 +37,10 @@ from comani.sim.model_index import (
     ModelIndex,
 )
 from comani.sim.model_index import entity_geometry as _entity_geometry
+from comani.sim.perception import Perception
+from comani.sim.robosuite_model import CameraSpec, make_robosuite_env
 from comani.sim.rotations import matrix_to_quat, matrix_to_rotvec, rotvec_to_matrix
-from comani.sim.scene import MAX_RENDER_SIZE, CameraSpec, make_robosuite_env
+from comani.sim.scene_sets import SceneSet, load_scene_set
 from comani.sim.state import TABLE, EntityGeometry, Pose, WorldState
 from comani.tasks.registry import Subtask, Task
 from comani.tasks.vocabulary import Entity, Suite
@@ -69,7 +76,7 @@ class CoManiEnv:
         control: str = "absolute",
         seed: int = 0,
         camera_spec: CameraSpec | None = None,
-        perception: Any | None = None,
+        perception: Perception | None = None,
     ) -> None:
         self.suite = Suite.parse(suite)
         self.control = control
@@ -81,6 +88,8 @@ class CoManiEnv:
         self.model: mujoco.MjModel = self._rs.sim.model._model
         self.data: mujoco.MjData = self._rs.sim.data._data
         self.index = ModelIndex.build(self.model)
+        #: The model's cameras and their renderers (closed by :meth:`close`).
+        self.cameras = Cameras(self.model, self.data, self.index.geom_owner, self.image_size)
         self.n_substeps = round(self._rs.control_timestep / self.model.opt.timestep)
         self._cpu_friendly_visuals()
 
@@ -107,8 +116,7 @@ class CoManiEnv:
         self._observation_keys: frozenset[str] = (
             frozenset({"rgb"}) if camera else frozenset()
         )
-        self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
-        self._scene_set = None
+        self._scene_set: SceneSet | None = None
         self._perception = perception
 
     # ------------------------------------------------------------------ model / state
@@ -155,11 +163,9 @@ class CoManiEnv:
         self._observation_keys = keys
 
     @property
-    def scene_set(self):
+    def scene_set(self) -> SceneSet:
         """The suite's matched initial states (loaded on first use)."""
         if self._scene_set is None:
-            from comani.sim.scenes import load_scene_set
-
             self._scene_set = load_scene_set(self.suite)
         return self._scene_set
 
@@ -195,8 +201,6 @@ class CoManiEnv:
     def set_subtask(self, subtask: Subtask) -> None:
         """Which entities perception treats as patient and target (CoMani-Seq switches these)."""
         self.subtask = subtask
-        if self._perception is not None:
-            self._perception.set_subtask(subtask)
 
     def step(self, action: np.ndarray) -> tuple[dict[str, Any], dict[str, Any]]:
         """One 20 Hz control step: ``obs, info`` with ``info["world"]`` the new WorldState."""
@@ -288,6 +292,7 @@ class CoManiEnv:
             gripper_opening=self.gripper_opening(),
             contacts=self.contacts(),
             pinched=self.pinched(),
+            eef_rotation=rot,
         )
 
     def proprio(self, world: WorldState | None = None) -> dict[str, Any]:
@@ -305,65 +310,41 @@ class CoManiEnv:
         }
 
     # ------------------------------------------------------------------ rendering
-    def renderer(self, width: int | None = None, height: int | None = None) -> mujoco.Renderer:
-        """A cached offscreen renderer for this image size (closed by :meth:`close`)."""
-        size = (int(height or self.image_size), int(width or self.image_size))
-        if max(size) > MAX_RENDER_SIZE or min(size) < 1:
-            raise ValueError(
-                f"image size {size[1]}x{size[0]} is outside 1..{MAX_RENDER_SIZE} pixels (the "
-                "offscreen buffer is sized in comani.sim.scene.MAX_RENDER_SIZE)"
-            )
-        if size not in self._renderers:
-            self._renderers[size] = mujoco.Renderer(self.model, height=size[0], width=size[1])
-            if len(self._renderers) == 1:
-                # registered after mujoco's EGL/OSMesa exit hook, so it runs before it: a
-                # renderer freed after the GL display is gone prints errors at exit
-                atexit.register(self._close_renderers)
-        return self._renderers[size]
-
-    def _close_renderers(self) -> None:
-        for renderer in self._renderers.values():
-            renderer.close()
-        self._renderers.clear()
-
     def render(self, width: int | None = None, height: int | None = None) -> np.ndarray:
         """RGB (H, W, 3) uint8 from the default camera."""
-        from comani.sim.camera import render_rgb
-
-        return render_rgb(self, width, height)
+        return self.cameras.rgb(width, height)
 
     def observe(self, keys: Iterable[str], world: WorldState | None = None) -> dict[str, Any]:
-        """Proprioception plus exactly the requested camera/perception keys."""
+        """Proprioception plus exactly the requested camera/perception keys (``world``: the
+        current state's WorldState when the caller has it already)."""
+        world = world or self.world_state()
         obs = self.proprio(world)
         keys = frozenset(keys) - PROPRIO_KEYS
         if keys:
-            from comani.sim.perception import perceive
-
-            obs.update(perceive(self, keys))
+            obs.update(self.perception.observe(self.cameras, world, self.geometry, self.subtask,
+                                               keys))
         return obs
 
+    def capture_entity_points(self) -> None:
+        """Perceive the entity points now for the next observation (``delay_steps`` latency)."""
+        self.perception.capture(self.cameras, self.world_state(), self.geometry, self.subtask)
+
     @property
-    def perception(self):
+    def perception(self) -> Perception:
         """The perception pipeline (oracle by default; see comani.sim.perception)."""
         if self._perception is None:
-            from comani.sim.perception import Perception
-
             self._perception = Perception(
                 rng=np.random.default_rng([self.seed, self.init_index or 0])
             )
-            if self.subtask is not None:
-                self._perception.set_subtask(self.subtask)
         return self._perception
 
-    def set_perception(self, perception: Any) -> None:
-        """Replace the perception pipeline (a ``--perception`` setting); it grounds the current
-        subtask and is reset, with the episode's seed, by the next :meth:`reset`."""
+    def set_perception(self, perception: Perception) -> None:
+        """Replace the perception pipeline (a ``--perception`` setting); it perceives the
+        current subtask and is reset, with the episode's seed, by the next :meth:`reset`."""
         self._perception = perception
-        if self.subtask is not None:
-            perception.set_subtask(self.subtask)
 
     def close(self) -> None:
-        self._close_renderers()
+        self.cameras.close()
         self._rs.close()
 
     def __enter__(self) -> CoManiEnv:

@@ -16,7 +16,7 @@ from itertools import permutations
 
 import numpy as np
 
-from comani.sim.scene import TABLE_TOP_Z
+from comani.sim.robosuite_model import TABLE_TOP_Z
 from comani.sim.state import EntityGeometry
 from comani.tasks.vocabulary import Entity, Suite
 

@@ -8,8 +8,9 @@ the visible surface *area* (one pixel per 5 mm cube first: a close view's dense 
 outvote the others; ``sampling`` selects "uniform" per pixel or farthest-point "spread"). Every
 ``*_points`` key is expressed in the reference camera's frame (``shoulder``, OpenCV axes, see
 ``comani.sim.camera``), whichever views saw the points, so the frame convention never changes.
-The actor is the six gripper keypoints of ``comani.sim.keypoints``, from the TCP pose and finger
-opening.
+The actor is the six gripper keypoints of ``comani.sim.gripper_keypoints``, from the TCP pose
+and finger opening. Perception reads no env: each call gets the cameras to render with and the
+world state, geometry and subtask it perceives (:meth:`Perception.observe`).
 
 Which case each entity was in is in :attr:`Perception.status` (keyed by entity name):
 
@@ -36,21 +37,21 @@ The locator is pluggable (a learned segmenter); :class:`NoisyOracleLocator`,
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from comani.sim.camera import CAMERA_ALIASES, CameraModel, RenderedFrame, render_frame
-from comani.sim.keypoints import gripper_keypoints
+from comani.sim.camera import CAMERA_ALIASES, CameraModel, FrameSource, RenderedFrame
+from comani.sim.gripper_keypoints import gripper_keypoints
 from comani.sim.model_index import OWNER_ID
+from comani.sim.perception_spec import PerceptionSpec
+from comani.sim.robosuite_model import DEFAULT_CAMERA, TABLE_TOP_Z
 from comani.sim.rotations import quat_to_matrix
-from comani.sim.scene import DEFAULT_CAMERA, TABLE_TOP_Z
+from comani.sim.state import EntityGeometry, Pose, WorldState
 from comani.tasks.registry import Subtask
 from comani.tasks.vocabulary import Entity
-
-if TYPE_CHECKING:
-    from comani.sim.env import CoManiEnv
 
 #: Bumped when what perception produces for a state changes (cameras, sampling, tracking):
 #: datasets record it, so sets made with an older perception are recognisably superseded.
@@ -162,9 +163,8 @@ class VisibleSurface:
         return len(self.world_points)
 
 
-def world_from_body(env: CoManiEnv, entity: Entity) -> tuple[np.ndarray, np.ndarray]:
-    """(rotation, translation) of the entity's body in the world (simulator truth)."""
-    pose = env.entity_pose(entity)
+def world_from_body(pose: Pose) -> tuple[np.ndarray, np.ndarray]:
+    """(rotation, translation) of a body in the world, from its (simulator truth) pose."""
     return quat_to_matrix(pose.quat), np.asarray(pose.pos, dtype=float)
 
 
@@ -216,7 +216,12 @@ def area_sample(points: np.ndarray, size: int, rng: np.random.Generator,
 
 @dataclass
 class Perception:
-    """Turns renders into the protocol's point observations for the current subtask."""
+    """Turns renders into the protocol's point observations of a subtask.
+
+    Its inputs are passed in at each call: the cameras to render with, the world state the
+    renders show (entity poses, the TCP), the entities' geometry and the subtask whose patient
+    and target are perceived; what it keeps between calls is the episode's tracks and draws.
+    """
 
     locator: EntityLocator = field(default_factory=OracleLocator)
     noise: PointNoise = field(default_factory=PointNoise)
@@ -224,7 +229,6 @@ class Perception:
     scene_points: int = SCENE_POINTS
     #: Seeds the episode (env.reset replaces it); per-step generators are derived from it.
     rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
-    subtask: Subtask | None = None
     #: Cameras whose pixels are fused into entity points (short or model names).
     views: tuple[str, ...] = DEFAULT_VIEWS
     #: "sample": fresh visible points each observation (GraphPoint); "track": persistent ones.
@@ -261,9 +265,6 @@ class Perception:
         self._delayed = None
         self.locator.reset()
 
-    def set_subtask(self, subtask: Subtask) -> None:
-        self.subtask = subtask
-
     # ---------------------------------------------------------------- tracker state
     def tracker_state(self) -> dict[str, Any]:
         """A copy of what carries over between observations (to perceive several cadences)."""
@@ -293,14 +294,17 @@ class Perception:
         points = np.concatenate(world) if world else np.zeros((0, 3))
         return VisibleSurface(points, masks)
 
-    def entity_points(self, env: CoManiEnv, entity: Entity, frames: list[RenderedFrame],
-                      reference: CameraModel, rng: np.random.Generator) -> np.ndarray:
-        """(N, 3) reference-camera points on ``entity`` (see the module docstring's cases)."""
+    def entity_points(self, entity: Entity, frames: list[RenderedFrame], reference: CameraModel,
+                      world_state: WorldState, geometry: EntityGeometry,
+                      rng: np.random.Generator) -> np.ndarray:
+        """(N, 3) reference-camera points on ``entity`` (see the module docstring's cases);
+        ``geometry`` is the entity's collision box."""
         surface = self.visible_surface(entity, frames)
-        rot, trans = world_from_body(env, entity)
-        n, step = surface.pixels, env.step_count
+        pose = world_state.poses[entity]
+        rot, trans = world_from_body(pose)
+        n, step = surface.pixels, world_state.step
         if self.mode == "track":
-            world = self._persistent_points(env, entity, surface, frames, rng)
+            world = self._persistent_points(entity, surface, frames, pose, geometry, rng)
         elif n >= self.min_visible_pixels:
             world = surface.world_points[self._draw(surface.world_points, rng)]
             self._tracks[entity] = EntityTrack((world - trans) @ rot, step)
@@ -310,7 +314,7 @@ class Perception:
             world = track.body_points @ rot.T + trans
             self.status[entity.value] = f"tracked ({step - track.step} steps; {n} px)"
         else:
-            world = self._box_points(env, entity, rng)
+            world = self._box_points(pose, geometry, rng)
             self.status[entity.value] = f"box ({n} px)"
         return self.noise.apply(reference.world_to_camera(world), rng)
 
@@ -321,15 +325,16 @@ class Perception:
             return area_sample(points, self.points_per_entity, rng)
         return draw_without_replacement(len(points), self.points_per_entity, rng)
 
-    def _persistent_points(self, env: CoManiEnv, entity: Entity, surface: VisibleSurface,
-                           frames: list[RenderedFrame], rng: np.random.Generator) -> np.ndarray:
+    def _persistent_points(self, entity: Entity, surface: VisibleSurface,
+                           frames: list[RenderedFrame], pose: Pose, geometry: EntityGeometry,
+                           rng: np.random.Generator) -> np.ndarray:
         """World positions of the entity's episode-long surface points; marks their visibility."""
-        rot, trans = world_from_body(env, entity)
+        rot, trans = world_from_body(pose)
         if entity not in self._surfaces:
             if surface.pixels < self.min_visible_pixels:
                 self.status[entity.value] = f"box ({surface.pixels} px)"
                 self.visibility[entity.value] = np.zeros(self.points_per_entity, dtype=bool)
-                return self._box_points(env, entity, rng)
+                return self._box_points(pose, geometry, rng)
             chosen = self._draw(surface.world_points, rng)
             self._surfaces[entity] = (surface.world_points[chosen] - trans) @ rot
         world = self._surfaces[entity] @ rot.T + trans
@@ -340,20 +345,21 @@ class Perception:
         self.status[entity.value] = f"track ({int(seen.sum())}/{len(world)} visible)"
         return world
 
-    def _box_points(self, env: CoManiEnv, entity: Entity, rng: np.random.Generator
+    def _box_points(self, pose: Pose, geometry: EntityGeometry, rng: np.random.Generator
                     ) -> np.ndarray:
-        """World points on the entity's collision box from the simulator pose."""
-        geometry = env.geometry[entity]
-        rot, trans = world_from_body(env, entity)
+        """World points on an entity's collision box ``geometry`` at its simulator pose."""
+        rot, trans = world_from_body(pose)
         local = rng.uniform(-1.0, 1.0, (self.points_per_entity, 3))
         face = rng.integers(0, 3, self.points_per_entity)
         local[np.arange(len(local)), face] = np.sign(local[np.arange(len(local)), face])
         body = geometry.center + local * geometry.half_extents
         return body @ rot.T + trans
 
-    def actor_points(self, env: CoManiEnv, camera: CameraModel) -> np.ndarray:
-        pos, rot = env.tcp_pose()
-        return camera.world_to_camera(gripper_keypoints(pos, rot, env.gripper_opening()))
+    def actor_points(self, world_state: WorldState, camera: CameraModel) -> np.ndarray:
+        """The six gripper keypoints at the state's TCP pose and opening, in ``camera``'s frame."""
+        keypoints = gripper_keypoints(world_state.eef.pos, world_state.tcp_rotation(),
+                                      world_state.gripper_opening)
+        return camera.world_to_camera(keypoints)
 
     def scene_cloud(self, frame: RenderedFrame, rng: np.random.Generator) -> np.ndarray:
         """(scene_points, 3) camera-frame points of everything inside the workspace box."""
@@ -370,51 +376,58 @@ class Perception:
         return cam_points[chosen]
 
     # ---------------------------------------------------------------- observations
-    def role_points(self, env: CoManiEnv, keys: frozenset[str], reference: RenderedFrame,
-                    rng: np.random.Generator) -> dict[str, np.ndarray]:
+    def role_points(self, cameras: FrameSource, keys: frozenset[str], reference: RenderedFrame,
+                    world: WorldState, geometry: Mapping[Entity, EntityGeometry],
+                    subtask: Subtask | None, rng: np.random.Generator) -> dict[str, np.ndarray]:
         """``patient_points`` / ``target_points`` among ``keys``, perceived now."""
-        subtask = self.subtask or env.subtask
         if subtask is None:
             raise RuntimeError("patient/target points need a subtask: call env.reset(task, k) "
                                "or env.set_subtask(subtask) first")
-        frames = self._view_frames(env, reference)
+        frames = self._view_frames(cameras, reference)
         out: dict[str, np.ndarray] = {}
         if "patient_points" in keys:
-            out["patient_points"] = self.entity_points(env, subtask.patient, frames,
-                                                       reference.camera, rng)
+            out["patient_points"] = self.entity_points(
+                subtask.patient, frames, reference.camera, world, geometry[subtask.patient], rng)
         if "target_points" in keys:
             if subtask.target is None:  # rotate: no target (the protocol's zeros)
                 out["target_points"] = np.zeros((self.points_per_entity, 3))
                 self.status["target"] = "none (rotate)"
             else:
-                out["target_points"] = self.entity_points(env, subtask.target, frames,
-                                                          reference.camera, rng)
+                out["target_points"] = self.entity_points(
+                    subtask.target, frames, reference.camera, world, geometry[subtask.target],
+                    rng)
         return out
 
-    def _view_frames(self, env: CoManiEnv, reference: RenderedFrame) -> list[RenderedFrame]:
+    def _view_frames(self, cameras: FrameSource, reference: RenderedFrame
+                     ) -> list[RenderedFrame]:
         """One depth + mask render per view (the reference render is reused when it has them)."""
         needs = frozenset({"depth"}) | frozenset(self.locator.needs)
         reusable = all(getattr(reference, image) is not None for image in needs)
         return [reference if reusable and view == DEFAULT_CAMERA
-                else render_frame(env, needs, camera=view) for view in self._model_views()]
+                else cameras.render(needs, camera=view) for view in self._model_views()]
 
-    def capture(self, env: CoManiEnv) -> None:
+    def capture(self, cameras: FrameSource, world: WorldState,
+                geometry: Mapping[Entity, EntityGeometry], subtask: Subtask | None) -> None:
         """Perceive the entity points now and hand them to the next observation instead of
-        fresh ones: ``delay_steps`` of latency (the evaluator calls this that many steps
-        before each policy call)."""
-        reference = render_frame(env, frozenset(), camera=DEFAULT_CAMERA)
-        self._delayed = self.role_points(env, _ENTITY_KEYS, reference,
-                                         self.step_rng(env.step_count))
+        fresh ones: ``delay_steps`` of latency (the evaluator has the env call this that many
+        steps before each policy call)."""
+        reference = cameras.render(frozenset(), camera=DEFAULT_CAMERA)
+        self._delayed = self.role_points(cameras, _ENTITY_KEYS, reference, world, geometry,
+                                         subtask, self.step_rng(world.step))
 
-    def observe(self, env: CoManiEnv, keys: frozenset[str]) -> dict[str, Any]:
-        """The requested camera/perception keys for the env's current state."""
+    def observe(self, cameras: FrameSource, world: WorldState,
+                geometry: Mapping[Entity, EntityGeometry], subtask: Subtask | None,
+                keys: frozenset[str]) -> dict[str, Any]:
+        """The requested camera/perception keys at ``world``, the state ``cameras`` render
+        (``geometry``: the entities' collision boxes; ``subtask``: whose patient and target)."""
+        keys = frozenset(keys)
         images = set(keys & _IMAGE_KEYS)
         if keys & _POINT_KEYS and DEFAULT_CAMERA in self._model_views():
             images |= {"depth"} | set(self.locator.needs)
         elif "scene_points" in keys:
             images |= {"depth"}
-        frame = render_frame(env, frozenset(images), camera=DEFAULT_CAMERA)
-        rng = self.step_rng(env.step_count)
+        frame = cameras.render(frozenset(images), camera=DEFAULT_CAMERA)
+        rng = self.step_rng(world.step)
         out: dict[str, Any] = {}
         for key in keys & _IMAGE_KEYS:
             out[key] = getattr(frame, key)
@@ -425,13 +438,14 @@ class Perception:
         if "cam_extrinsics" in keys:
             out["cam_extrinsics"] = frame.camera.extrinsics.copy()
         if "actor_points" in keys:
-            out["actor_points"] = self.actor_points(env, frame.camera)
+            out["actor_points"] = self.actor_points(world, frame.camera)
         if keys & _ENTITY_KEYS:
             if self._delayed is not None:
                 out.update({k: v for k, v in self._delayed.items() if k in keys})
                 self._delayed = None
             else:
-                out.update(self.role_points(env, keys & _ENTITY_KEYS, frame, rng))
+                out.update(self.role_points(cameras, keys & _ENTITY_KEYS, frame, world,
+                                            geometry, subtask, rng))
         if "scene_points" in keys:
             out["scene_points"] = self.scene_cloud(frame, rng)
         return out
@@ -457,6 +471,8 @@ def _visible_in(frame: RenderedFrame, mask: np.ndarray, world: np.ndarray) -> np
     return seen
 
 
-def perceive(env: CoManiEnv, keys: frozenset[str]) -> dict[str, Any]:
-    """Entry point used by :meth:`CoManiEnv.observe`."""
-    return env.perception.observe(env, frozenset(keys))
+def perception_from_spec(spec: PerceptionSpec, **kwargs: Any) -> Perception:
+    """The :class:`Perception` a ``--perception`` setting names (``kwargs``: further fields)."""
+    return Perception(locator=NoisyOracleLocator(spec.erode_px),
+                      noise=PointNoise(spec.dropout, spec.jitter_std),
+                      views=spec.views or DEFAULT_VIEWS, delay_steps=spec.delay_steps, **kwargs)

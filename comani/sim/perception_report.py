@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from comani.sim.camera import CAMERA_ALIASES, RenderedFrame, camera_model, render_frame
+from comani.sim.camera import CAMERA_ALIASES, RenderedFrame
 from comani.sim.model_index import OWNER_ID
 from comani.sim.perception import MIN_VISIBLE_PIXELS, POLICY_CALL_STRIDE, Perception
 from comani.sim.rotations import quat_to_matrix
@@ -161,12 +161,12 @@ def render_views(env: Any, views: Sequence[str]) -> tuple[dict[str, RenderedFram
                                                           dict[str, RenderedFrame]]:
     """Each view's depth + segmentation, with the robot and without it (for the visible share)."""
     images = frozenset({"depth", "segmentation"})
-    frames = {v: render_frame(env, images, camera=v) for v in views}
+    frames = {v: env.cameras.render(images, camera=v) for v in views}
     robot = _robot_geoms(env)
     groups = env.model.geom_group[robot].copy()
     env.model.geom_group[robot] = 0  # group 0 is hidden in renders
     try:
-        bare = {v: render_frame(env, frozenset({"segmentation"}), camera=v) for v in views}
+        bare = {v: env.cameras.render(frozenset({"segmentation"}), camera=v) for v in views}
     finally:
         env.model.geom_group[robot] = groups
     return frames, bare
@@ -201,14 +201,14 @@ class ReportBuilder:
         for perception in self.perceptions.values():
             perception.reset()
             perception.rng = np.random.default_rng(list(seed))
-            perception.set_subtask(task.subtasks[0])
 
     def frame(self, task: Task, phase: str) -> dict[str, np.ndarray]:
         """Perceive the env's current state under every setting; returns world centroids of
         the patient's points per setting."""
         env = self.env
         frames, bare = render_views(env, self.views)
-        reference = camera_model(env)
+        reference = env.cameras.camera_model()
+        world_state = env.world_state()
         subtask = task.subtasks[0]
         centroids = {}
         for setting, perception in self.perceptions.items():
@@ -217,8 +217,9 @@ class ReportBuilder:
             for role, entity in (("patient", subtask.patient), ("target", subtask.target)):
                 if entity is None:
                     continue
-                rng = perception.step_rng(env.step_count)
-                cam_points = perception.entity_points(env, entity, chosen, reference, rng)
+                rng = perception.step_rng(world_state.step)
+                cam_points = perception.entity_points(entity, chosen, reference, world_state,
+                                                      env.geometry[entity], rng)
                 world = reference.camera_to_world(cam_points)
                 visible = sum(int(perception.locator.locate(entity, frames[v]).sum())
                               for v in views)
@@ -268,7 +269,7 @@ def build_report(env: Any, tasks: Sequence[Task], scenes: int, settings: Sequenc
                  sampling: str = "area") -> PerceptionReport:
     """Run the experts on ``scenes`` initial states of each task and perceive their episodes
     at the evaluator's cadence; the reset phase covers ``reset_scenes`` states (default all)."""
-    from comani.datagen.experts import run_expert
+    from comani.datagen.source_demos import run_expert
 
     builder = ReportBuilder(env, tasks[0].suite.value, settings, sampling)
     report = builder.report

@@ -9,13 +9,16 @@ Forms (``comani evaluate --perception``, ``comani sweep --settings``)::
     front | wrist | shoulder | front+wrist   these views only (fused when several)
 
 The canonical string (:attr:`PerceptionSpec.name`) is part of a run's identity and of every
-record. Parsing imports no simulator, so the CLI can reject a bad spec before anything starts.
+record. Parsing imports no simulator, so the CLI can reject a bad spec before anything starts;
+``comani.sim.perception.perception_from_spec`` builds the perception a spec names.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from typing import Any
+
+from comani.errors import CoManiError
 
 DEFAULT_SPEC = "oracle"
 #: Short names of the model's cameras that perception can look through. ``shoulder`` is CoMani's
@@ -36,7 +39,7 @@ VALID_FORMS = ("oracle, noisy:erode=2, noisy:erode=1,dropout=0.2,jitter=0.005, d
                "or cameras such as front, wrist, shoulder, front+wrist")
 
 
-class PerceptionSpecError(ValueError):
+class PerceptionSpecError(CoManiError, ValueError):
     """A ``--perception`` string that is not one of the valid forms."""
 
 
@@ -72,15 +75,6 @@ class PerceptionSpec:
     def corruption(self) -> float:
         """One number to put on a plot's x axis (0 for the clean setting)."""
         return float(self.erode_px + self.dropout + 100 * self.jitter_std + self.delay_steps)
-
-    def build(self, **kwargs: Any) -> Any:
-        """The :class:`comani.sim.perception.Perception` for this setting."""
-        from comani.sim.perception import DEFAULT_VIEWS, NoisyOracleLocator, Perception, PointNoise
-
-        return Perception(locator=NoisyOracleLocator(self.erode_px),
-                          noise=PointNoise(self.dropout, self.jitter_std),
-                          views=self.views or DEFAULT_VIEWS, delay_steps=self.delay_steps,
-                          **kwargs)
 
 
 def parse_perception(text: str | None) -> PerceptionSpec:

@@ -67,6 +67,18 @@ class WorldState:
     contacts: frozenset[tuple[str, str]] = field(default_factory=frozenset)
     #: Entities touched by both fingers at once (a grasp when the fingers are apart).
     pinched: frozenset[str] = field(default_factory=frozenset)
+    #: The TCP's 3x3 rotation as the simulator computed it (``eef.quat`` is derived from it),
+    #: so perception's gripper keypoints match the simulator's to the bit; not stored in
+    #: records, so None in states read back (:meth:`tcp_rotation` then uses ``eef.quat``).
+    eef_rotation: np.ndarray | None = field(default=None, compare=False, repr=False)
+
+    def tcp_rotation(self) -> np.ndarray:
+        """The TCP's rotation matrix (public TCP frame, see ``comani.sim.gripper_keypoints``)."""
+        if self.eef_rotation is not None:
+            return self.eef_rotation
+        from comani.sim.rotations import quat_to_matrix
+
+        return quat_to_matrix(self.eef.quat)
 
     def touching(self, a: Entity | str, b: Entity | str) -> bool:
         a, b = str(a), str(b)

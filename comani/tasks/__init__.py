@@ -8,14 +8,14 @@ from comani.tasks.language import (
     parse_instruction,
 )
 from comani.tasks.registry import (
-    Subtask,
-    Task,
+    UnknownTaskError,
     all_tasks,
     get_task,
     parse_task_list,
     parse_task_ref,
     suite_tasks,
 )
+from comani.tasks.task import Subtask, Task
 from comani.tasks.vocabulary import SCENE_OBJECTS, Action, Entity, Modifier, Role, Split, Suite
 
 __all__ = [
@@ -33,6 +33,7 @@ __all__ = [
     "Subtask",
     "Suite",
     "Task",
+    "UnknownTaskError",
     "all_tasks",
     "get_task",
     "parse_instruction",

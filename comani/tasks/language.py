@@ -20,7 +20,8 @@ from __future__ import annotations
 import re
 from typing import Protocol
 
-from comani.tasks.registry import Subtask
+from comani.errors import CoManiError
+from comani.tasks.task import Subtask
 from comani.tasks.vocabulary import Action, Entity, Modifier
 
 _ENTITY_PHRASES: dict[str, Entity] = {
@@ -55,7 +56,7 @@ _ARTICLES = {"the", "a", "an"}
 _SEPARATORS = re.compile(r"\s*(?:→|->|;|,\s*then\b|\bthen\b|\band then\b)\s*")
 
 
-class InstructionParseError(ValueError):
+class InstructionParseError(CoManiError, ValueError):
     """An instruction outside the grammar; the message lists what is understood."""
 
 

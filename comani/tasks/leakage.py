@@ -23,8 +23,10 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from comani.errors import CoManiError
 from comani.tasks.ids import PaperIndex
-from comani.tasks.registry import Subtask, Task, all_tasks, get_task, suite_tasks
+from comani.tasks.registry import all_tasks, get_task, suite_tasks
+from comani.tasks.task import Subtask, Task
 from comani.tasks.vocabulary import Entity, Split, Suite
 
 #: What records and tables say about a policy's training data.
@@ -38,7 +40,7 @@ LEAKAGE_FOOTNOTE = ("† run with --allow-leakage: the checkpoint was trained on
 UNKNOWN_TRAINING_NOTE = "training data unknown"
 
 
-class LeakageError(ValueError):
+class LeakageError(CoManiError, ValueError):
     """Evaluating OOD tasks whose subtask graph the checkpoint was trained on."""
 
 
@@ -89,7 +91,7 @@ def trained_tasks_from_demos(demos: Iterable[Any]) -> list[dict[str, Any]]:
 
     ``demos`` are :class:`policies.common.dataset.DemoInfo`-like objects (``suite``,
     ``paper_index``, ``action``, ``modifier``, ``patient``, ``target``) or the ``comani``
-    metadata dicts of :func:`comani.datagen.hdf5.demo_meta`. The graph is taken from the
+    metadata (:class:`comani.datagen.hdf5.DemoMeta`, or its dict). The graph is taken from the
     metadata, not the registry, so data whose metadata disagrees with the registry is still
     judged by what it really contains.
     """

@@ -17,85 +17,27 @@ Mod is evaluated on Seq without any sequence-level data.
 from __future__ import annotations
 
 from collections.abc import Iterable
-from dataclasses import dataclass
 
+from comani.errors import CoManiError, CoManiValueError
 from comani.tasks.ids import CodeId, PaperIndex
-from comani.tasks.vocabulary import Action, Entity, Modifier, Split, Suite
+from comani.tasks.language import GrammarParser
+from comani.tasks.task import Subtask, Task
+from comani.tasks.vocabulary import Split, Suite
+
+__all__ = [
+    "Subtask",  # re-exported: defined in comani.tasks.task
+    "Task",
+    "UnknownTaskError",
+    "all_tasks",
+    "get_task",
+    "parse_task_list",
+    "parse_task_ref",
+    "suite_tasks",
+]
 
 
-@dataclass(frozen=True)
-class Subtask:
-    """One atomic interaction: the subtask graph actor -[action, modifier]-> patient -> target."""
-
-    action: Action
-    modifier: Modifier
-    patient: Entity
-    target: Entity | None
-    instruction: str
-    actor: Entity = Entity.GRIPPER
-    #: For CoMani-Seq subtasks: the CoMani-Mod task this step is (paper index).
-    atomic: PaperIndex | None = None
-
-    def __post_init__(self) -> None:
-        if (self.action is Action.ROTATE) != (self.target is None):
-            raise ValueError(f"rotate (and only rotate) has no target: {self}")
-
-    def to_dict(self) -> dict[str, object]:
-        out: dict[str, object] = {
-            "action": self.action.value,
-            "modifier": self.modifier.value,
-            "patient": self.patient.value,
-            "target": self.target.value if self.target else None,
-        }
-        if self.atomic is not None:
-            out["atomic_paper_index"] = self.atomic.value
-        return out
-
-
-@dataclass(frozen=True)
-class Task:
-    suite: Suite
-    paper_index: PaperIndex
-    code_id: CodeId
-    instruction: str
-    split: Split
-    subtasks: tuple[Subtask, ...]
-
-    @property
-    def is_sequence(self) -> bool:
-        return self.suite is Suite.SEQ
-
-    @property
-    def ood_count(self) -> int:
-        """Number of OOD atomic subtasks (CoMani-Seq grouping; 0 or 1 for atomic tasks)."""
-        if not self.is_sequence:
-            return int(self.split is Split.OOD)
-        return sum(
-            get_task(Suite.MOD, s.atomic).split is Split.OOD for s in self.subtasks if s.atomic
-        )
-
-    @property
-    def id_ood(self) -> str:
-        """The paper's "ID/OOD" column for sequences, e.g. ``"2/1"``."""
-        return f"{len(self.subtasks) - self.ood_count}/{self.ood_count}"
-
-    @property
-    def label(self) -> str:
-        """Human-facing name: the paper index, which is what tables and file names use."""
-        return f"{self.suite.value}-{self.paper_index.value:02d}"
-
-    def to_dict(self) -> dict[str, object]:
-        out: dict[str, object] = {
-            "suite": self.suite.value,
-            "paper_index": self.paper_index.value,
-            "code_id": self.code_id.value,
-            "instruction": self.instruction,
-            "split": self.split.value,
-            "subtasks": [s.to_dict() for s in self.subtasks],
-        }
-        if self.is_sequence:
-            out["id_ood"] = self.id_ood
-        return out
+class UnknownTaskError(CoManiError, KeyError):
+    """A task number that the suite does not have; the message gives the valid range."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -173,9 +115,7 @@ _SEQ_ROWS: tuple[tuple[int, int, str, tuple[int, int, int]], ...] = (
 
 
 def _atomic_tasks(suite: Suite, rows: Iterable[tuple[int, int, str, Split]]) -> tuple[Task, ...]:
-    from comani.tasks.language import GrammarParser  # the parser is how rows become graphs
-
-    parser = GrammarParser()
+    parser = GrammarParser()  # the parser is how rows become graphs
     tasks = []
     for paper, code, text, split in rows:
         (graph,) = parser.parse(text)
@@ -202,7 +142,8 @@ def _seq_tasks(mod: tuple[Task, ...]) -> tuple[Task, ...]:
                     atomic=PaperIndex(Suite.MOD, index),
                 )
             )
-        split = Split.OOD if any(by_paper[i].split is Split.OOD for i in atomic) else Split.ID
+        atomic_splits = tuple(by_paper[i].split for i in atomic)
+        split = Split.OOD if Split.OOD in atomic_splits else Split.ID
         tasks.append(
             Task(
                 Suite.SEQ,
@@ -211,6 +152,7 @@ def _seq_tasks(mod: tuple[Task, ...]) -> tuple[Task, ...]:
                 text,
                 split,
                 tuple(subtasks),
+                atomic_splits,
             )
         )
     return tuple(tasks)
@@ -255,7 +197,7 @@ def get_task(suite: Suite | str, ref: PaperIndex | CodeId) -> Task:
     for task in suite_tasks(suite):
         if getattr(task, field) == ref:
             return task
-    raise KeyError(_unknown_task_message(suite, ref))
+    raise UnknownTaskError(_unknown_task_message(suite, ref))
 
 
 def parse_task_ref(text: str | int, suite: Suite | str) -> Task:
@@ -264,7 +206,7 @@ def parse_task_ref(text: str | int, suite: Suite | str) -> Task:
     raw = str(text).strip().lower()
     kind, _, number = raw.rpartition(":")
     if kind not in ("", "paper", "code") or not number.lstrip("-").isdigit():
-        raise ValueError(
+        raise CoManiValueError(
             f"cannot read task {text!r}: give a paper index such as 3, or a code ID as code:3"
         )
     value = int(number)

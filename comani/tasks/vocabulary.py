@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from enum import Enum
 
+from comani.errors import CoManiValueError
+
 
 class _Named(str, Enum):
     """A string enum whose ``str()`` is its value and whose parse error lists the valid choices."""
@@ -24,7 +26,8 @@ class _Named(str, Enum):
             if key in (member.value, member.name.lower()):
                 return member
         choices = ", ".join(m.value for m in cls)
-        raise ValueError(f"unknown {cls.__name__.lower()} {text!r}; choose one of: {choices}")
+        raise CoManiValueError(
+            f"unknown {cls.__name__.lower()} {text!r}; choose one of: {choices}")
 
 
 class Suite(_Named):

@@ -17,7 +17,7 @@ from collections.abc import Mapping
 import numpy as np
 import torch
 
-from policies.common.keypoints import rotvec_to_matrix
+from policies.common.keypoint_actions import rotvec_to_matrix
 
 ABSOLUTE, DELTA = "absolute", "delta"
 #: Normaliser entry of each action space's model-space actions.

@@ -49,7 +49,7 @@ from policies.baselines.configuration import (  # noqa: F401  (re-exported: olde
     ConfigT,
     pick_config,
 )
-from policies.common.keypoints import rotvec_to_matrix
+from policies.common.keypoint_actions import rotvec_to_matrix
 from policies.common.language import EmbeddingCache, get_text_encoder
 from policies.common.normalization import FeatureStats, Normalizer
 

@@ -4,9 +4,14 @@ checked by name without loading a network; LeRobot keeps its configs apart for t
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from dataclasses import asdict, dataclass, fields, replace
-from typing import Any, TypeVar
+from dataclasses import asdict, dataclass
+from typing import Any
+
+from policies.common.config import (  # noqa: F401  (re-exported: older imports)
+    ConfigT,
+    PolicyConfig,
+    pick_config,
+)
 
 #: Config fields that are optimisation settings (they go to the shared TrainConfig).
 OPTIMISATION_FIELDS = frozenset({"batch_size", "steps", "lr", "weight_decay", "grad_clip", "seed"})
@@ -17,16 +22,11 @@ OPTIMISATION_FIELDS = frozenset({"batch_size", "steps", "lr", "weight_decay", "g
 ACTION_SPACES = ("absolute", "delta")
 
 
-@dataclass
-class BaselineConfig:
-    """Fields every baseline has; each policy subclasses it with its architecture fields."""
+@dataclass(frozen=True)
+class BaselineConfig(PolicyConfig):
+    """Fields every baseline has; each policy subclasses it with its architecture fields (the
+    observation window, ``n_obs_steps``/``obs_stride``/``horizon``, is every policy's)."""
 
-    n_obs_steps: int = 2
-    #: Frames between the observations a model sees. The evaluator calls ``infer`` once per
-    #: executed chunk (by default all 10 actions), so consecutive calls are 10 steps apart and
-    #: training windows are cut with the same spacing; keep it equal to ``execute_steps``.
-    obs_stride: int = 10
-    horizon: int = 10
     batch_size: int = 16
     steps: int = 1000
     lr: float = 1e-4
@@ -43,34 +43,7 @@ class BaselineConfig:
             raise ValueError(f"unknown action_space {self.action_space!r}; choose one of: "
                              f"{', '.join(ACTION_SPACES)}")
 
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
     def model_dict(self) -> dict[str, Any]:
         """What defines the network (checkpoints are checked against it); optimisation fields
         are left out so ``--steps`` can change on resume."""
         return {k: v for k, v in asdict(self).items() if k not in OPTIMISATION_FIELDS}
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> BaselineConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = set(data) - known
-        if unknown:
-            raise ValueError(f"unknown {cls.__name__} fields {sorted(unknown)}; "
-                             f"known: {sorted(known)}")
-        # JSON turns tuples (layer widths) into lists
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
-
-
-ConfigT = TypeVar("ConfigT", bound=BaselineConfig)
-
-
-def pick_config(presets: Mapping[str, ConfigT], name: str | ConfigT,
-                **overrides: Any) -> ConfigT:
-    """A named preset (``tiny``/``small``/``paper``) or a config object, with overrides."""
-    if not isinstance(name, str):
-        return replace(name, **overrides)
-    try:
-        return replace(presets[name], **overrides)
-    except KeyError:
-        raise ValueError(f"unknown config {name!r}; choose one of: {', '.join(presets)}") from None

@@ -34,6 +34,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from comani.datagen.hdf5 import DemoMeta
+from comani.errors import CoManiError, CoManiFileNotFoundError
 from comani.protocol import ACTION_DIM
 from comani.tasks import PaperIndex, Split, Suite, get_task
 
@@ -52,13 +54,14 @@ FRAME_SHAPES: dict[str, tuple[int, ...]] = {
 }
 
 
-class DatasetFormatError(ValueError):
+class DatasetFormatError(CoManiError, ValueError):
     """The HDF5 file does not follow the CoMani dataset contract."""
 
 
 @dataclass(frozen=True)
 class DemoInfo:
-    """One demo's identity, read from its ``comani`` attribute."""
+    """One demo's identity, read from its ``comani`` attribute
+    (:class:`comani.datagen.hdf5.DemoMeta`) and its place in the file."""
 
     file_index: int
     name: str
@@ -97,8 +100,8 @@ def array_path(key: str) -> str:
 def open_hdf5(path: Path) -> h5py.File:
     """Open a dataset or pack read-only; an unreadable file is one error naming it."""
     if not path.exists():
-        raise FileNotFoundError(f"dataset {path} does not exist; generate it with "
-                                "`comani generate` first")
+        raise CoManiFileNotFoundError(f"dataset {path} does not exist; generate it with "
+                                      "`comani generate` first")
     if path.is_dir():
         raise DatasetFormatError(f"{path} is a directory; pass a dataset .hdf5 file")
     if path.stat().st_size == 0:
@@ -125,29 +128,25 @@ def check_readable(path: str | os.PathLike[str]) -> None:
 def _read_demo_info(file_index: int, name: str, group: h5py.Group, path: Path,
                     pack: dict[str, Any] | None = None) -> DemoInfo:
     try:
-        meta = json.loads(group.attrs["comani"])
-        subtask = meta["subtask"]
+        meta = DemoMeta.from_json(group.attrs["comani"])
         length = int(group.attrs.get("num_samples", group["actions"].shape[0]))
-        suite = Suite.parse(meta["suite"])
-        paper_index = int(meta["paper_index"])
-    except (KeyError, json.JSONDecodeError, ValueError) as exc:
+        suite = Suite.parse(meta.suite)
+    except (KeyError, ValueError) as exc:  # DatasetError is a ValueError
         raise DatasetFormatError(
             f"{path}:{name} lacks valid 'comani' metadata ({exc}); regenerate it with "
             "`comani generate` or see docs for the dataset contract"
         ) from exc
-    split = get_task(suite, PaperIndex(suite, paper_index)).split.value
-    starts = tuple(sorted(int(b) for b in meta.get("subtask_boundaries") or [0]))
+    split = get_task(suite, PaperIndex(suite, meta.paper_index)).split.value
+    starts = tuple(sorted(meta.subtask_boundaries or (0,)))
     source, demo_name = str(path), name
     if pack is not None:  # a pack keeps each demo's original name and file
         demo_name = str(group.attrs["source_name"])
         source = pack["sources"][int(group.attrs["source_index"])]["path"]
     return DemoInfo(
         file_index=file_index, name=demo_name, length=length, suite=suite.value,
-        paper_index=paper_index, code_id=int(meta["code_id"]),
-        instruction=str(meta["instruction"]), action=str(subtask["action"]),
-        modifier=str(subtask["modifier"]), patient=str(subtask["patient"]),
-        target=str(subtask.get("target") or ""), subtask_starts=starts, split=split,
-        group=name, source=source,
+        paper_index=meta.paper_index, code_id=meta.code_id, instruction=meta.instruction,
+        action=meta.action, modifier=meta.modifier, patient=meta.patient,
+        target=meta.target or "", subtask_starts=starts, split=split, group=name, source=source,
     )
 
 
@@ -293,6 +292,14 @@ class WindowDataset(Dataset):
         data = self._handles[info.file_index][f"data/{info.group}/{array_path(key)}"]
         low, high = int(frames.min()), int(frames.max())
         return np.asarray(data[low:high + 1])[frames - low]
+
+    def demo_array(self, demo: int, key: str) -> np.ndarray:
+        """Every frame of ``key`` (a key this dataset reads) in demo number ``demo``."""
+        return self._frames(demo, key, np.arange(self.demos[demo].length))
+
+    def item_of(self, demo: int, t: int) -> int:
+        """The sample index of step ``t`` of demo number ``demo`` (inverse of ``["index"]``)."""
+        return int(sum(info.length for info in self.demos[:demo])) + int(t)
 
     def window_frames(self, demo: int, t: int) -> tuple[np.ndarray, np.ndarray]:
         """Observation and future frame indices of sample (demo, t), clamped to the demo."""
@@ -442,7 +449,7 @@ def synthetic_demo(task: Any, length: int, rng: np.random.Generator) -> dict[str
     """One scripted demo of an atomic ``task``: reach the patient, close, carry it to the goal
     the modifier names (above the target for ``on``, 0.15 m along -y for ``right``), or turn it
     a quarter turn for ``rotate``. Returns the contract's arrays (camera-frame points)."""
-    from comani.sim.keypoints import gripper_keypoints
+    from comani.sim.gripper_keypoints import gripper_keypoints
     from comani.sim.rotations import matrix_to_quat, matrix_to_rotvec
 
     (subtask,) = task.subtasks
@@ -531,13 +538,9 @@ def write_synthetic_dataset(
                         key, data=value.astype(np.float32) if key in float32_keys else value)
                 group.attrs["num_samples"] = length
                 group.attrs["model_file"] = "<mujoco/>"
-                (subtask,) = task.subtasks
-                group.attrs["comani"] = json.dumps({
-                    "suite": task.suite.value, "paper_index": task.paper_index.value,
-                    "code_id": task.code_id.value, "instruction": subtask.instruction,
-                    "subtask": subtask.to_dict(), "init_index": len(names),
-                    "source_demo": None, "subtask_boundaries": [0], "seed": seed,
-                })
+                group.attrs["comani"] = DemoMeta.for_task(
+                    task, init_index=len(names), source_demo=None, subtask_boundaries=[0],
+                    seed=seed).to_json()
                 names.append(name)
         data.attrs["total"] = len(names) * length
         data.attrs["env_args"] = json.dumps({"env_name": f"CoMani-{suite}", "type": 1,

@@ -3,7 +3,8 @@
 A model is any ``torch.nn.Module`` with ``compute_loss(batch) -> (loss, logs)``; the loop does
 the rest the same way for all of them, so differences in results come from the models and not
 from the recipe: AdamW (the paper's optimiser; no EMA), linear warm-up then cosine decay,
-gradient clipping, a rich progress bar with loss and rate, periodic checkpoints and resume.
+gradient clipping, progress (loss and rate, through comani.progress), periodic checkpoints and
+resume under one LOCK per run directory (comani.run_dir).
 
 A checkpoint is one ``torch.save`` dict of plain data (loadable with ``weights_only=True``)::
 
@@ -38,11 +39,24 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from comani import __version__
+from comani.errors import CoManiError, CoManiFileNotFoundError
+from comani.progress import progress_bar
+from comani.provenance import checkpoint_dir, latest_checkpoint  # the run layout evaluate reads
+from comani.run_dir import (
+    Difference,
+    RunDirLockedError,
+    field_differences,
+    run_lock,
+    write_atomically,
+)
+from policies.common.config import upgrade_field_names
 from policies.common.dataset import to_device
 from policies.common.provenance import dataset_provenance
 from policies.common.runtime import resolve_device, resolve_precision
 
 CHECKPOINT_FORMAT = 1
+#: The run's settings, rewritten by each call (resumable fields such as ``steps`` may change).
+RUN_FILE = "run.json"
 #: Train-config fields that may change on resume (they do not change what is being optimised).
 RESUMABLE_CHANGES = frozenset({"steps", "save_every", "log_every", "num_workers", "device",
                                "threads", "keep_last", "precision", "time_limit_s"})
@@ -51,16 +65,20 @@ RESUMABLE_CHANGES = frozenset({"steps", "save_every", "log_every", "num_workers"
 DEFAULT_PART_BYTES = 16 * 2**20
 
 
-class CheckpointMismatchError(ValueError):
+class CheckpointMismatchError(CoManiError, ValueError):
     """A checkpoint does not belong to this code, config or dataset (a bad argument, so the CLI
     prints it as one error, not a traceback)."""
 
 
-class CheckpointReadError(ValueError):
+class TrainingLockedError(RunDirLockedError):
+    """Another training is writing to the same run directory."""
+
+
+class CheckpointReadError(CoManiError, ValueError):
     """A file that cannot be read as a checkpoint at all (empty, truncated, text, random)."""
 
 
-class TrainingDivergedError(FloatingPointError, ValueError):
+class TrainingDivergedError(CoManiError, FloatingPointError, ValueError):
     """The loss became NaN/inf on finite data (one line in the CLI; checkpoints are kept)."""
 
 
@@ -122,17 +140,6 @@ def code_version(model: torch.nn.Module) -> str:
     return f"comani-{__version__}/{type(model).__name__}-v{getattr(model, 'code_version', 1)}"
 
 
-def checkpoint_dir(out_dir: str | Path) -> Path:
-    return Path(out_dir) / "checkpoints"
-
-
-def latest_checkpoint(out_dir: str | Path) -> Path | None:
-    """The highest-step ``step_*.pt`` under ``out_dir/checkpoints`` (None when there is none)."""
-    found = sorted(checkpoint_dir(out_dir).glob("step_*.pt"),
-                   key=lambda p: int(p.stem.split("_")[1]))
-    return found[-1] if found else None
-
-
 def _torch_load(path: Path) -> Any:
     """``torch.load`` onto the CPU; any failure to parse becomes one :class:`CheckpointReadError`
     naming the file (torch's own errors are EOFError, 'invalid load key', zip errors...)."""
@@ -156,10 +163,10 @@ def load_checkpoint(path: str | Path, policy: str | None = None) -> dict[str, An
     if path.is_dir():
         found = latest_checkpoint(path)
         if found is None:
-            raise FileNotFoundError(f"no step_*.pt checkpoint under {checkpoint_dir(path)}")
+            raise CoManiFileNotFoundError(f"no step_*.pt checkpoint under {checkpoint_dir(path)}")
         path = found
     if not path.exists():
-        raise FileNotFoundError(f"checkpoint {path} does not exist")
+        raise CoManiFileNotFoundError(f"checkpoint {path} does not exist")
     state = _torch_load(path)
     if isinstance(state, dict) and state.get("model_parts"):
         state["model"] = {**state["model"], **_read_parts(path, state["model_parts"])}
@@ -203,8 +210,9 @@ def _read_parts(main: Path, names: list[str]) -> dict[str, torch.Tensor]:
     for name in names:
         part = main.with_name(name)
         if not part.exists():
-            raise FileNotFoundError(f"{main} is split into {len(names) + 1} files and {part} "
-                                    "is missing; copy every part next to it")
+            raise CoManiFileNotFoundError(
+                f"{main} is split into {len(names) + 1} files and {part} is missing; copy every "
+                "part next to it")
         weights.update(_torch_load(part)["model"])
     return weights
 
@@ -222,21 +230,25 @@ def check_compatible(state: Mapping[str, Any], *, policy: str, version: str,
         problems.append(f"policy {state['policy']!r} != {policy!r}")
     if state["code_version"] != version:
         problems.append(f"code version {state['code_version']!r} != {version!r}")
-    for key in sorted(set(state["config"]) | set(config)):
-        if state["config"].get(key) != config.get(key):
-            problems.append(f"config.{key}: checkpoint {state['config'].get(key)!r}, "
-                            f"now {config.get(key)!r}")
+    # a field renamed since the checkpoint was written (GraphPoint's n_obs) is the same field
+    stored, config = upgrade_field_names(state["config"]), upgrade_field_names(config)
+    differing = [("config", d) for d in _by_name(field_differences(stored, config))]
     if train_config is not None:
-        for key in sorted(set(state["train_config"]) | set(train_config)):
-            old, new = state["train_config"].get(key), train_config.get(key)
-            if key not in RESUMABLE_CHANGES and old != new:
-                problems.append(f"train_config.{key}: checkpoint {old!r}, now {new!r}")
+        differing += [("train_config", d) for d in _by_name(field_differences(
+            state["train_config"], train_config, ignore=RESUMABLE_CHANGES))]
+    problems += [f"{group}.{d.name}: checkpoint {d.before!r}, now {d.now!r}"
+                 for group, d in differing]
     if dataset_hash is not None and state["dataset_hash"] != dataset_hash:
         problems.append(f"dataset hash {state['dataset_hash']} != {dataset_hash} (other data)")
     if problems:
         raise CheckpointMismatchError(
             f"checkpoint {state.get('path', '?')} does not match this run:\n  - "
             + "\n  - ".join(problems) + "\n" + fix)
+
+
+def _by_name(differences: list[Difference]) -> list[Difference]:
+    """Differences listed alphabetically, as the message always has."""
+    return sorted(differences, key=lambda d: d.name)
 
 
 def _lr_factor(step: int, cfg: TrainConfig) -> float:
@@ -260,23 +272,6 @@ def _batches(dataset: Dataset, cfg: TrainConfig, epoch_seed: int) -> Iterator[An
                              f"{cfg.batch_size}; lower the batch size or add demos")
         yield from loader
         epoch += 1
-
-
-def _progress_bar() -> Any:
-    from rich.console import Console
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
-
-    return Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(),
-                    TextColumn("loss {task.fields[loss]}"), TextColumn("{task.fields[rate]}"),
-                    TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(),
-                    console=Console(stderr=True))
 
 
 def train_loop(
@@ -307,7 +302,33 @@ def train_loop(
 
     ``deadline`` (a ``time.monotonic()`` value; default: ``cfg.time_limit_s`` from now) ends the
     run early with a checkpoint, leaving time to write it; the same call later continues.
+
+    One training per ``out_dir`` at a time (a ``LOCK`` as :mod:`comani.run_dir` takes it): a
+    second one would interleave its checkpoints with the first's.
     """
+    out_dir = Path(out_dir)
+    checkpoint_dir(out_dir).mkdir(parents=True, exist_ok=True)
+    with run_lock(out_dir, tool="comani train", error=TrainingLockedError):
+        return _train_loop(model, dataset, cfg, out_dir, policy=policy, config=config,
+                           dataset_hash=dataset_hash, extra=extra, resume=resume,
+                           init_from=init_from, deadline=deadline)
+
+
+def _train_loop(
+    model: torch.nn.Module,
+    dataset: Dataset,
+    cfg: TrainConfig,
+    out_dir: str | Path,
+    *,
+    policy: str,
+    config: Mapping[str, Any],
+    dataset_hash: str,
+    extra: Mapping[str, Any] | None = None,
+    resume: bool = True,
+    init_from: Mapping[str, Any] | None = None,
+    deadline: float | None = None,
+) -> TrainResult:
+    """:func:`train_loop` once its run directory is locked."""
     out_dir = Path(out_dir)
     if deadline is None and cfg.time_limit_s:
         deadline = time.monotonic() + cfg.time_limit_s
@@ -356,7 +377,7 @@ def train_loop(
                        "init_from": init_from.get("init_from")}
     if previous is None:  # what the data (and a warm start's weights) trained on
         provenance = dataset_provenance(dataset, init_from)
-    (out_dir / "run.json").write_text(json.dumps(
+    write_atomically(out_dir / RUN_FILE, json.dumps(
         {"policy": policy, "code_version": version, "config": dict(config),
          "train_config": cfg.to_dict(), "dataset_hash": dataset_hash, "init_from": lineage},
         indent=2, default=str))
@@ -389,8 +410,8 @@ def train_loop(
     autocast = torch.autocast(device.type, dtype=torch.bfloat16,
                               enabled=precision == "bfloat16")
     stopped_for_time = False
-    with _progress_bar() as bar, log_file:
-        bar_task = bar.add_task("train", total=cfg.steps, completed=step, loss="-", rate="")
+    with progress_bar(None, cfg.steps, "train", completed=step, loss="-", rate="") as bar, \
+            log_file:
         while step < cfg.steps:
             batch = to_device(next(batches), device)
             with autocast:
@@ -418,10 +439,10 @@ def train_loop(
                 history.append(record)
                 log_file.write(json.dumps(record) + "\n")
                 log_file.flush()
-                bar.update(bar_task, loss=f"{record['loss']:.4f}",
-                           rate=f"{record['steps_per_s']:.2f} step/s")
+                bar.advance(0, loss=f"{record['loss']:.4f}",
+                            rate=f"{record['steps_per_s']:.2f} step/s")
                 window_loss, window_start, window_steps = 0.0, time.perf_counter(), 0
-            bar.update(bar_task, completed=step)
+            bar.advance(1)
             now = time.monotonic()
             out_of_time = deadline is not None and step < cfg.steps and (
                 now + (now - run_start) / (step - first_step) + 2 * save_seconds > deadline)

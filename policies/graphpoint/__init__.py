@@ -1,7 +1,8 @@
 """GraphPoint: semantic entity graphs and point trajectories (the paper's method).
 
-``make_policy(checkpoint)`` loads a trained policy; ``make_policy()`` loads the checkpoint that
-ships with CoMani (:data:`SHIPPED_CHECKPOINT`, ``small`` config, CoMani-Mod + CoMani-Act data);
+``make_policy(checkpoint)`` loads a trained policy; ``make_policy()`` loads a checkpoint that
+ships with CoMani: one model per suite as in the paper (:data:`SHIPPED_CHECKPOINTS`, ``small``
+config, each trained on its own suite's ID tasks only; CoMani-Seq uses the CoMani-Mod model);
 ``make_policy(config="small")`` builds an untrained one (latency benchmarks, smoke tests).
 Training lives in :mod:`policies.graphpoint.training`.
 """
@@ -13,19 +14,36 @@ from typing import Any
 
 from policies.graphpoint.configuration_graphpoint import (
     CONFIGS,
+    PRESETS,
     VARIANTS,
     GraphPointConfig,
     get_config,
 )
-from policies.graphpoint.modeling_graphpoint import GraphPointModel, GraphPointPolicy
+from policies.graphpoint.modeling_graphpoint import GraphPointModel
+from policies.graphpoint.policy_graphpoint import GraphPointPolicy
 
-#: Trained by ``comani train --policy graphpoint --config small`` on generated CoMani-Mod data,
-#: then continued (``--init-from``) on CoMani-Mod + CoMani-Act data, exported with
-#: ``comani export-checkpoint`` (docs/graphpoint.md has the commands).
-SHIPPED_CHECKPOINT = Path(__file__).parent / "checkpoints" / "graphpoint-small-mod-act.pt"
+_CHECKPOINTS = Path(__file__).parent / "checkpoints"
 
-__all__ = ["CONFIGS", "SHIPPED_CHECKPOINT", "VARIANTS", "GraphPointConfig", "GraphPointModel",
-           "GraphPointPolicy", "default_checkpoint", "get_config", "load_model", "make_policy"]
+#: The model ``comani evaluate --policy graphpoint`` loads for each suite when no checkpoint is
+#: given: ``comani train --policy graphpoint --config small`` on that suite's generated ID data
+#: only, exported with ``comani export-checkpoint`` (docs/graphpoint.md has the commands).
+#: CoMani-Seq runs with the CoMani-Mod model, as in the paper.
+SHIPPED_CHECKPOINTS = {"mod": _CHECKPOINTS / "graphpoint-small-mod.pt",
+                       "act": _CHECKPOINTS / "graphpoint-small-act.pt",
+                       "seq": _CHECKPOINTS / "graphpoint-small-mod.pt"}
+
+#: What ``make_policy()`` loads when nothing names a suite (``comani serve``, scripts).
+SHIPPED_CHECKPOINT = SHIPPED_CHECKPOINTS["mod"]
+
+#: The earlier checkpoint trained on CoMani-Mod *and* CoMani-Act ID data (contaminated for Mod
+#: OOD, Act OOD and Seq OOD: the leakage guard refuses those). Kept because committed runs under
+#: results/runs/graphpoint-small-v3-* name it and must re-run from a clone.
+MOD_ACT_CHECKPOINT = _CHECKPOINTS / "graphpoint-small-mod-act.pt"
+
+__all__ = ["CONFIGS", "MOD_ACT_CHECKPOINT", "PRESETS", "SHIPPED_CHECKPOINT",
+           "SHIPPED_CHECKPOINTS", "VARIANTS", "GraphPointConfig",
+           "GraphPointModel", "GraphPointPolicy", "default_checkpoint", "get_config", "load_model",
+           "make_policy"]
 
 
 def load_model(checkpoint: str | Path) -> GraphPointModel:
@@ -47,10 +65,14 @@ def load_model(checkpoint: str | Path) -> GraphPointModel:
 
 
 def default_checkpoint(variant: str | None = None, config: str | None = None,
-                       **_: Any) -> Path | None:
-    """What :func:`make_policy` loads without a checkpoint: the shipped one for the full model,
-    nothing when a ``config`` (untrained) or a ``variant`` is asked for."""
-    return SHIPPED_CHECKPOINT if variant is None and config is None else None
+                       suite: str | None = None, **_: Any) -> Path | None:
+    """What :func:`make_policy` loads without a checkpoint: the evaluated ``suite``'s shipped
+    model for the full variant (CoMani-Mod's when no suite is named), nothing when a ``config``
+    (untrained) or a ``variant`` is asked for."""
+    if variant is not None or config is not None:
+        return None
+    return SHIPPED_CHECKPOINTS.get(str(suite).lower(), SHIPPED_CHECKPOINT) if suite else \
+        SHIPPED_CHECKPOINT
 
 
 def make_policy(checkpoint: str | Path | None = None, variant: str | None = None,

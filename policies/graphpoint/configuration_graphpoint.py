@@ -17,8 +17,10 @@ Sizes:
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import dataclass
 from typing import Any, Literal
+
+from policies.common.config import PolicyConfig, pick_config
 
 Connectivity = Literal["chain", "full"]
 Language = Literal["factored", "raw", "none"]
@@ -27,7 +29,7 @@ Output = Literal["points", "delta"]
 
 
 @dataclass(frozen=True)
-class GraphPointConfig:
+class GraphPointConfig(PolicyConfig):
     # -- architecture ----------------------------------------------------------------------
     d_model: int = 256
     n_heads: int = 8
@@ -35,12 +37,10 @@ class GraphPointConfig:
     enc_layers: int = 16
     dec_layers: int = 6
     ff_mult: int = 4
-    n_obs: int = 10  # current frame + 9 history frames
-    #: Control steps between history frames. The policy keeps one frame per infer() call and
-    #: the evaluator executes the whole 10-action chunk per call, so training windows use the
-    #: same spacing (set it to the evaluator's execute_steps if that is changed).
-    obs_stride: int = 10
-    horizon: int = 10  # H future steps
+    #: Current frame + 9 history frames (older checkpoints call it ``n_obs``). ``obs_stride``
+    #: (10: the policy keeps one frame per infer() call, and the evaluator executes the whole
+    #: 10-action chunk per call) and ``horizon`` (H = 10 future steps) are the base's.
+    n_obs_steps: int = 10
     n_points: int = 32  # points per patient / target set fed to the model
     n_cls: int = 4  # learned CLS tokens per entity per frame
     lang_dim: int = 384
@@ -85,28 +85,21 @@ class GraphPointConfig:
         """Per-step output: 6 keypoints x xyz + gripper, or a 7-d Cartesian delta action."""
         return 19 if self.output == "points" else 7
 
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> GraphPointConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = set(data) - known
-        if unknown:
-            raise ValueError(f"unknown GraphPoint config fields {sorted(unknown)}; the checkpoint "
-                             "comes from other code")
-        return cls(**data)
 
 
-CONFIGS: dict[str, GraphPointConfig] = {
+PRESETS: dict[str, GraphPointConfig] = {
     "paper": GraphPointConfig(),
     "paper-4pairs": GraphPointConfig(enc_layers=8, name="paper-4pairs"),
     "small": GraphPointConfig(d_model=128, n_heads=4, enc_layers=4, dec_layers=2, n_points=16,
                               batch_size=16, steps=15_000, lr=3e-4, threads=1, name="small"),
-    "tiny": GraphPointConfig(d_model=32, n_heads=2, enc_layers=2, dec_layers=1, n_obs=4,
-                             n_points=8, n_cls=2, text_encoder="fake", batch_size=8, steps=200,
-                             lr=1e-3, warmup_steps=0, save_every=100, threads=1, name="tiny"),
+    "tiny": GraphPointConfig(d_model=32, n_heads=2, enc_layers=2, dec_layers=1,
+                             n_obs_steps=4, n_points=8, n_cls=2, text_encoder="fake",
+                             batch_size=8, steps=200, lr=1e-3, warmup_steps=0, save_every=100,
+                             threads=1, name="tiny"),
 }
+
+#: The named sizes under their earlier name.
+CONFIGS = PRESETS
 
 #: Paper Table V rows, as config overrides.
 VARIANTS: dict[str, dict[str, Any]] = {
@@ -123,18 +116,11 @@ VARIANTS: dict[str, dict[str, Any]] = {
 def get_config(name: str | GraphPointConfig = "small", variant: str | None = None,
                **overrides: Any) -> GraphPointConfig:
     """A named size, with an ablation variant and field overrides applied on top."""
-    if isinstance(name, GraphPointConfig):
-        config = name
-    else:
-        try:
-            config = CONFIGS[name]
-        except KeyError:
-            raise ValueError(f"unknown GraphPoint config {name!r}; choose one of: "
-                             f"{', '.join(CONFIGS)}") from None
+    config = pick_config(PRESETS, name)
     if variant:
         try:
             overrides = {**VARIANTS[variant], **overrides, "variant": variant}
         except KeyError:
             raise ValueError(f"unknown GraphPoint variant {variant!r}; choose one of: "
                              f"{', '.join(VARIANTS)}") from None
-    return replace(config, **overrides)
+    return pick_config(PRESETS, config, **overrides)

@@ -92,7 +92,7 @@ def fit_normalizer(model: GraphPointModel, dataset: WindowDataset, seed: int = 0
 def make_dataset(data: str | Path | Sequence[str | Path], config: GraphPointConfig,
                  **kwargs: Any) -> WindowDataset:
     return WindowDataset(data, obs_keys=OBS_KEYS, future_keys=FUTURE_KEYS, start_keys=START_KEYS,
-                         n_obs=config.n_obs, horizon=config.horizon,
+                         n_obs=config.n_obs_steps, horizon=config.horizon,
                          obs_stride=config.obs_stride, **kwargs)
 
 

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from policies.baselines.configuration import BaselineConfig
 
 
-@dataclass
+@dataclass(frozen=True)
 class ACTConfig(BaselineConfig):
     #: ACT conditions on the current frame only.
     n_obs_steps: int = 1

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from policies.baselines.configuration import BaselineConfig
 
 
-@dataclass
+@dataclass(frozen=True)
 class CbFConfig(BaselineConfig):
     #: Two observation frames and delta actions, as the paper's CbF run (``obs2_delta``).
     n_obs_steps: int = 2

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from policies.baselines.configuration import BaselineConfig
 
 
-@dataclass
+@dataclass(frozen=True)
 class DiffusionPolicyConfig(BaselineConfig):
     n_obs_steps: int = 2
     image_widths: tuple[int, ...] = (32, 64, 128)

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from policies.baselines.configuration import BaselineConfig
 
 
-@dataclass
+@dataclass(frozen=True)
 class DP3Config(BaselineConfig):
     n_obs_steps: int = 2
     #: The paper ran DP3 with delta actions.

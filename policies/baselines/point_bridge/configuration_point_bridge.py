@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from policies.baselines.configuration import BaselineConfig
 
 
-@dataclass
+@dataclass(frozen=True)
 class PointBridgeConfig(BaselineConfig):
     #: Frames of history (BAKU-style trunks read a short history of observation tokens).
     n_obs_steps: int = 2

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from policies.baselines.configuration import BaselineConfig
 
 
-@dataclass
+@dataclass(frozen=True)
 class PointPolicyConfig(BaselineConfig):
     #: Frames of point-track history per token (Point Policy feeds tracks, not single frames);
     #: with ``obs_stride`` 10 four frames span the last 1.5 s.

@@ -6,12 +6,12 @@ frozen embedding of the full instruction is projected into one more token append
 sequence; a readout token carries the gripper command. A transformer encoder mixes the tokens;
 each actor token predicts its own future track (``horizon`` steps, as offsets from its current
 position), and the executable TCP pose at each future step is the least-squares rigid fit of the
-six predicted keypoints (:func:`policies.common.keypoints.fit_pose`), taken to the world frame
-with the camera extrinsics.
+six predicted keypoints (:func:`policies.common.keypoint_actions.fit_pose`), taken to the world
+frame with the camera extrinsics.
 
 The future track a token learns is that keypoint on the *commanded* TCP pose (the dataset's
 absolute action), not where the keypoint was observed later
-(:func:`policies.common.keypoints.commanded_keypoints` says why).
+(:func:`policies.common.keypoint_actions.commanded_keypoints` says why).
 
 With ``action_space="delta"`` the network is the same; only the pose recovery changes: the
 motion from the current keypoints' fit to each predicted fit is applied to the observed TCP pose
@@ -45,7 +45,11 @@ from policies.baselines.base import (
     last_frames,
 )
 from policies.baselines.point_policy.configuration_point_policy import PointPolicyConfig
-from policies.common.keypoints import commanded_keypoints, keypoints_to_poses, rotvec_to_matrix
+from policies.common.keypoint_actions import (
+    commanded_keypoints,
+    keypoints_to_poses,
+    rotvec_to_matrix,
+)
 from policies.common.language import EmbeddingCache
 from policies.common.normalization import FeatureStats, Normalizer
 

@@ -1,12 +1,8 @@
-"""Matched initial scenes: a fixed, versioned set of initial states per suite.
+"""Generating and validating scene sets: draw placements, settle them in the simulator, check.
 
-State k is one scene (object poses + knob angle) used by *every* task of the suite, so two
-trials with the same k differ only in the instruction. The sets are generated once by a seeded
-command (``comani scenes --suite S``), validated, and stored as small JSON files in
-``comani/data/scenes/``; :meth:`CoManiEnv.reset` loads state k from there. A file records its
-format version, seed, generator settings and which validations ran.
-
-Validation of a candidate scene (all must pass, else the candidate is redrawn):
+``comani scenes --suite S`` draws the suite's matched initial states with a seeded generator and
+stores them (:mod:`comani.sim.scene_sets` owns the file format and loading). Validation of a
+candidate scene (all must pass, else the candidate is redrawn):
 
 * footprints (collision boxes, rotated by yaw) do not overlap, with ``FOOTPRINT_MARGIN``;
 * after settling for ``SETTLE_STEPS`` control steps with the robot holding its home pose,
@@ -18,11 +14,7 @@ Validation of a candidate scene (all must pass, else the candidate is redrawn):
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from importlib import resources
-from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -30,6 +22,7 @@ import numpy as np
 from comani.sim.layout import LANE_WIDTH, LAYOUTS, sample_placements
 from comani.sim.model_index import POSED_ENTITIES
 from comani.sim.rotations import matrix_to_rotvec, quat_to_matrix
+from comani.sim.scene_sets import SCENE_VERSION, SceneFileError, SceneSet, SceneState
 from comani.sim.state import EntityGeometry, Pose, WorldState
 from comani.tasks.registry import suite_tasks
 from comani.tasks.vocabulary import SCENE_OBJECTS, Entity, Suite
@@ -37,8 +30,6 @@ from comani.tasks.vocabulary import SCENE_OBJECTS, Entity, Suite
 if TYPE_CHECKING:
     from comani.sim.env import CoManiEnv
 
-#: Bump when the file format or the generator changes what a state means.
-SCENE_VERSION = 1
 DEFAULT_COUNT = 50
 SETTLE_STEPS = 20  # 1 s at 20 Hz
 FOOTPRINT_MARGIN = 0.015  # metres between collision boxes at placement
@@ -50,121 +41,6 @@ MAX_PENETRATION = 0.003  # metres
 TARGETS = (Entity.WOODEN_CABINET, Entity.STOVE, Entity.PLATE)
 
 
-class SceneFileError(RuntimeError):
-    """A scene file is missing, from another format version, or does not validate."""
-
-
-@dataclass(frozen=True)
-class SceneState:
-    """One matched initial state: where every object rests, and the knob angle."""
-
-    index: int
-    poses: dict[Entity, Pose]
-    knob_angle: float
-
-    def placements(self) -> dict[Entity, np.ndarray]:
-        return {e: np.concatenate([p.pos, p.quat]) for e, p in self.poses.items()}
-
-    def to_dict(self) -> dict[str, object]:
-        return {
-            "index": self.index,
-            "poses": {e.value: [round(v, 6) for v in p.to_list()] for e, p in self.poses.items()},
-            "knob_angle": round(float(self.knob_angle), 6),
-        }
-
-    @classmethod
-    def from_dict(cls, data: dict) -> SceneState:
-        return cls(
-            index=int(data["index"]),
-            poses={Entity(k): Pose.from_list(v) for k, v in data["poses"].items()},
-            knob_angle=float(data["knob_angle"]),
-        )
-
-
-@dataclass(frozen=True)
-class SceneSet:
-    """All initial states of one suite, with how they were made."""
-
-    suite: Suite
-    seed: int
-    states: tuple[SceneState, ...]
-    version: int = SCENE_VERSION
-    meta: dict[str, object] = field(default_factory=dict)
-
-    def __len__(self) -> int:
-        return len(self.states)
-
-    def state(self, index: int) -> SceneState:
-        if isinstance(index, bool) or not isinstance(index, int | np.integer):
-            raise TypeError(f"init index must be an int, got {index!r}")
-        if not 0 <= index < len(self.states):
-            raise IndexError(
-                f"{self.suite.title} has initial states 0-{len(self.states) - 1}, not {index}; "
-                f"regenerate with `comani scenes --suite {self.suite.value} --count N` for more"
-            )
-        return self.states[int(index)]
-
-    def to_dict(self) -> dict[str, object]:
-        return {
-            "format": "comani-scenes",
-            "version": self.version,
-            "suite": self.suite.value,
-            "seed": self.seed,
-            "count": len(self.states),
-            "meta": self.meta,
-            "states": [s.to_dict() for s in self.states],
-        }
-
-    @classmethod
-    def from_dict(cls, data: dict) -> SceneSet:
-        if data.get("format") != "comani-scenes":
-            raise SceneFileError("not a CoMani scene file (no 'format': 'comani-scenes')")
-        if int(data["version"]) != SCENE_VERSION:
-            raise SceneFileError(
-                f"scene file version {data['version']} != supported {SCENE_VERSION}; "
-                f"regenerate it with `comani scenes --suite {data.get('suite', 'S')}`"
-            )
-        states = tuple(SceneState.from_dict(s) for s in data["states"])
-        for k, state in enumerate(states):
-            if state.index != k:
-                raise SceneFileError(f"state {k} is stored with index {state.index}")
-        return cls(Suite.parse(data["suite"]), int(data["seed"]), states,
-                   int(data["version"]), dict(data.get("meta", {})))
-
-    def save(self, path: Path | None = None) -> Path:
-        path = Path(path) if path else default_scene_path(self.suite)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(self.to_dict(), indent=1) + "\n")
-        return path
-
-
-def default_scene_path(suite: Suite | str) -> Path:
-    """Where the repo keeps the suite's scene file (inside the ``comani`` package data)."""
-    package = Path(str(resources.files("comani")))
-    return package / "data" / "scenes" / f"{Suite.parse(suite).value}.json"
-
-
-_CACHE: dict[Path, SceneSet] = {}
-
-
-def load_scene_set(suite: Suite | str, path: Path | None = None) -> SceneSet:
-    """The suite's stored initial states (cached per file)."""
-    suite = Suite.parse(suite)
-    path = Path(path) if path else default_scene_path(suite)
-    if path not in _CACHE:
-        if not path.is_file():
-            raise SceneFileError(
-                f"no initial scenes for {suite.title} at {path}; "
-                f"generate them with `comani scenes --suite {suite.value}`"
-            )
-        scene_set = SceneSet.from_dict(json.loads(path.read_text()))
-        if scene_set.suite is not suite:
-            raise SceneFileError(f"{path} holds {scene_set.suite.title} scenes, not {suite.title}")
-        _CACHE[path] = scene_set
-    return _CACHE[path]
-
-
-# ---------------------------------------------------------------------------- validation
 def _footprint_corners(placement: np.ndarray, geometry: EntityGeometry) -> np.ndarray:
     """(4, 2) xy corners of an upright object's collision box at ``placement``."""
     rot = quat_to_matrix(placement[3:7])[:2, :2]

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from comani.sim.keypoints import kabsch, reference_keypoints
+from comani.sim.gripper_keypoints import kabsch, reference_keypoints
 from comani.sim.rotations import matrix_to_rotvec
 
 

@@ -1,0 +1,141 @@
+"""Checkpoint provenance as the benchmark reads it, and the evaluation's leakage guard.
+
+Training writes which tasks (as subtask graphs) and which dataset files a model saw into every
+checkpoint (``policies.common.provenance.dataset_provenance``); ``comani evaluate`` reads it
+back (:func:`checkpoint_provenance`) and refuses OOD tasks whose graph was trained on
+(:func:`guard`; the graph logic is :mod:`comani.tasks.leakage`). A checkpoint trained before
+provenance existed can carry it in a sidecar ``<name>.provenance.json`` keyed by the
+checkpoint's SHA-256, so the weights file, and the hash that committed records cite, stay
+unchanged. This module owns the sidecar format (reader and writer) and the run-directory layout
+the evaluator finds a checkpoint in, so the benchmark reads checkpoints without importing the
+method packages.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+from comani.policy_registry import UNTRAINED_POLICIES
+from comani.tasks import Task
+from comani.tasks.leakage import (
+    TRAINING_DATA_KNOWN,
+    TRAINING_DATA_NONE,
+    TRAINING_DATA_UNKNOWN,
+    LeakageError,
+    find_leakage,
+    leakage_refusal,
+)
+
+SIDECAR_SUFFIX = ".provenance.json"
+
+
+def sha256_of(path: str | Path) -> str | None:
+    """The records' content hash, imported when used: ``comani.evaluation`` loads the rollout
+    code (scipy, the experts), which a GPU training machine does not have."""
+    from comani.evaluation.records import sha256_of as records_sha256
+
+    return records_sha256(path)
+
+
+def checkpoint_dir(out_dir: str | Path) -> Path:
+    """Where a training run directory keeps its ``step_*.pt`` checkpoints."""
+    return Path(out_dir) / "checkpoints"
+
+
+def latest_checkpoint(out_dir: str | Path) -> Path | None:
+    """The highest-step ``step_*.pt`` under ``out_dir/checkpoints`` (None when there is none)."""
+    found = sorted(checkpoint_dir(out_dir).glob("step_*.pt"),
+                   key=lambda p: int(p.stem.split("_")[1]))
+    return found[-1] if found else None
+
+
+def sidecar_path(checkpoint: str | Path) -> Path:
+    path = Path(checkpoint)
+    return path.with_name(path.stem + SIDECAR_SUFFIX)
+
+
+def write_sidecar(checkpoint: str | Path, provenance: Mapping[str, Any]) -> Path:
+    """Attach ``provenance`` to an existing checkpoint without rewriting it."""
+    out = sidecar_path(checkpoint)
+    out.write_text(json.dumps({"checkpoint_sha256": sha256_of(checkpoint),
+                               "provenance": dict(provenance)}, indent=2,
+                              ensure_ascii=False) + "\n")
+    return out
+
+
+def checkpoint_provenance(checkpoint: str | Path | None) -> dict[str, Any] | None:
+    """The provenance of a checkpoint file or run directory; None when it has none (older
+    checkpoints, other formats, remote policies). A sidecar counts only for the exact file it
+    was written for: a retrained file at the same path does not inherit it."""
+    if checkpoint is None:
+        return None
+    path = Path(checkpoint)
+    if path.is_dir():
+        found = latest_checkpoint(path)
+        if found is None:
+            return None
+        path = found
+    if not path.is_file():
+        return None
+    sidecar = sidecar_path(path)
+    if sidecar.exists():
+        data = json.loads(sidecar.read_text())
+        if data.get("checkpoint_sha256") == sha256_of(path):
+            return data["provenance"]
+    try:
+        import torch
+
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception:  # not a torch checkpoint (a plugin's own format): training data unknown
+        return None
+    return state.get("provenance") if isinstance(state, dict) else None
+
+
+def guard(policy: str, checkpoint: str | Path | None, tasks: Iterable[Task],
+          allow_leakage: bool = False) -> dict[str, Any]:
+    """Check the evaluated ``tasks`` against the checkpoint's training data.
+
+    Returns what every record carries: ``training_data`` (known / unknown / none),
+    ``trained_on`` (:func:`provenance_summary`, None when unknown), ``allow_leakage`` and
+    ``leakage`` (paper index -> the overlaps, as text). Raises
+    :class:`~comani.tasks.leakage.LeakageError` (one line naming each overlap) when an OOD
+    composition was trained on and ``allow_leakage`` is off.
+    """
+    tasks = tuple(tasks)
+    provenance = checkpoint_provenance(checkpoint)
+    if provenance is None:
+        status = (TRAINING_DATA_NONE if policy in UNTRAINED_POLICIES and checkpoint is None
+                  else TRAINING_DATA_UNKNOWN)
+        return {"training_data": status, "allow_leakage": allow_leakage, "leakage": {},
+                "trained_on": None}
+    overlaps = find_leakage(provenance, tasks)
+    if overlaps and not allow_leakage:
+        raise LeakageError(leakage_refusal(overlaps))
+    leakage: dict[str, list[str]] = {}
+    for overlap in overlaps:
+        leakage.setdefault(str(overlap.evaluated.paper_index.value), []).append(str(overlap))
+    return {"training_data": TRAINING_DATA_KNOWN, "allow_leakage": allow_leakage,
+            "leakage": leakage, "trained_on": provenance_summary(provenance)}
+
+
+def provenance_summary(provenance: Mapping[str, Any]) -> dict[str, Any]:
+    """What a record keeps of a checkpoint's provenance: the trained tasks as ``suite:paper``
+    labels and the dataset hashes (the graphs follow from the labels via the registry)."""
+    out: dict[str, Any] = {
+        "tasks": [f"{t['suite']}:{t['paper_index']}" for t in provenance["trained_tasks"]],
+        "datasets": [dict(d) for d in provenance.get("datasets", [])]}
+    for key in ("reconstructed", "incomplete"):
+        if provenance.get(key):
+            out[key] = True
+    return out
+
+
+def record_fields(training: Mapping[str, Any], paper_index: int) -> dict[str, Any]:
+    """The fields :func:`guard`'s answer adds to one episode record (its task's overlaps)."""
+    return {"training_data": training["training_data"],
+            "trained_on": training.get("trained_on"),
+            "allow_leakage": bool(training["allow_leakage"]),
+            "leakage": list(training["leakage"].get(str(paper_index), []))}

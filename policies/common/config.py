@@ -1,0 +1,83 @@
+"""The base of every policy configuration (GraphPoint's and the baselines'), without torch.
+
+One frozen dataclass family: each policy subclasses :class:`PolicyConfig` with its own fields
+and keeps its named configs (``tiny``, ``small``, ``paper``, ...) in a module-level ``PRESETS``
+dict; :func:`pick_config` gets one by name with overrides; :meth:`PolicyConfig.to_dict` is what
+checkpoints store and :meth:`PolicyConfig.from_dict` reads it back, accepting the field names
+that older checkpoints used (:data:`LEGACY_FIELD_NAMES`), so the shipped GraphPoint checkpoint
+and earlier training runs still load.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any, TypeVar
+
+#: Field names written by earlier code -> today's. GraphPoint called the observed frame count
+#: ``n_obs`` until its config and the baselines' became one family.
+LEGACY_FIELD_NAMES: dict[str, str] = {"n_obs": "n_obs_steps"}
+
+
+def upgrade_field_names(data: Mapping[str, Any]) -> dict[str, Any]:
+    """``data`` with legacy field names renamed (a name already present wins), so a stored
+    config compares and loads as today's."""
+    out = dict(data)
+    for old, new in LEGACY_FIELD_NAMES.items():
+        if old in out and new not in out:
+            out[new] = out.pop(old)
+    return out
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Fields every policy has: the observation window a model is trained and run with."""
+
+    #: Observed frames per model input: the current one and ``n_obs_steps - 1`` earlier ones.
+    n_obs_steps: int = 2
+    #: Control steps between observed frames. The evaluator calls ``infer`` once per executed
+    #: chunk (by default all 10 actions), so consecutive calls are 10 steps apart and training
+    #: windows are cut with the same spacing; keep it equal to the evaluator's execute_steps.
+    obs_stride: int = 10
+    #: Future actions predicted per call.
+    horizon: int = 10
+
+    @classmethod
+    def label(cls) -> str:
+        """How error messages name this family (``GraphPoint``, ``ACT``)."""
+        return cls.__name__.removesuffix("Config") or cls.__name__
+
+    def to_dict(self) -> dict[str, Any]:
+        """The plain dict a checkpoint stores."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls: type[ConfigT], data: Mapping[str, Any]) -> ConfigT:
+        """The config a checkpoint stored, legacy field names included (JSON and older code
+        turn tuples such as layer widths into lists; they are tuples again here)."""
+        data = upgrade_field_names(data)
+        known = {f.name for f in fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"unknown {cls.label()} config fields {sorted(unknown)}: the "
+                             f"checkpoint comes from other code; known: {sorted(known)}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+
+
+ConfigT = TypeVar("ConfigT", bound=PolicyConfig)
+
+
+def pick_config(presets: Mapping[str, ConfigT], name: str | ConfigT,
+                **overrides: Any) -> ConfigT:
+    """A named preset or a config object, with field overrides applied (legacy field names
+    accepted, as in :meth:`PolicyConfig.from_dict`)."""
+    overrides = upgrade_field_names(overrides)
+    if not isinstance(name, str):
+        return replace(name, **overrides)
+    try:
+        preset = presets[name]
+    except KeyError:
+        label = type(next(iter(presets.values()))).label() if presets else "policy"
+        raise ValueError(f"unknown {label} config {name!r}; choose one of: "
+                         f"{', '.join(presets)}") from None
+    return replace(preset, **overrides)
