@@ -32,8 +32,9 @@ from typing import Any
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:  # run as a script from anywhere
-    sys.path.insert(0, str(REPO))
+for path in (REPO, REPO / "benchmarks"):  # run as a script from anywhere
+    if str(path) not in sys.path:
+        sys.path.insert(0, str(path))
 
 #: Horizontal world directions the patient is shifted along (x: away from the robot, y: left).
 DIRECTIONS = {"x": np.array([1.0, 0.0, 0.0]), "y": np.array([0.0, 1.0, 0.0])}
@@ -78,7 +79,8 @@ def object_following(policy: Any, data: str | Path, windows: int = 48, shift: fl
                      lead_steps: int = 5, history: int = 10, stride: int = 10,
                      seed: int = 0) -> dict[str, Any]:
     """Gains of ``policy`` on pre-grasp windows of ``data`` (see the module doc)."""
-    from comani.tasks import PaperIndex, Suite, get_task
+    from open_loop import window_subtask
+
     from policies.common.dataset import WindowDataset
 
     keys = sorted(set(policy.observation_keys) | {"patient_points", "cam_extrinsics"})
@@ -90,13 +92,7 @@ def object_following(policy: Any, data: str | Path, windows: int = 48, shift: fl
     gains: dict[str, list[float]] = {"all_frames": [], "current_frame": []}
     for n, item in enumerate(picks):
         sample = dataset[int(item)]
-        demo, t = (int(v) for v in sample["index"])
-        info = dataset.demos[demo]
-        suite = Suite.parse(info.suite)
-        task = get_task(suite, PaperIndex(suite, info.paper_index))
-        subtask = task.subtasks[info.subtask_starts.index(info.subtask_start(t))]
-        frames = dataset.window_frames(demo, t)[0]
-        first = int(np.sum(frames == frames[0])) - 1  # a window clamped at 0 repeats frame 0
+        subtask, first = window_subtask(dataset, sample)
         base = _predict(policy, sample, keys, subtask, first, history, seed + n)
         for direction in DIRECTIONS.values():
             for mode, span in (("all_frames", slice(None)), ("current_frame", slice(-1, None))):

@@ -36,10 +36,23 @@ if str(REPO) not in sys.path:  # run as a script from anywhere
     sys.path.insert(0, str(REPO))
 
 
+def window_subtask(dataset: Any, sample: dict[str, Any]) -> tuple[Any, int]:
+    """The subtask a training window belongs to, and the first of its history frames that is
+    not padding (a window clamped at frame 0 repeats frame 0): the policy is fed from there."""
+    from comani.tasks import PaperIndex, Suite, get_task
+
+    demo, t = (int(v) for v in sample["index"])
+    info = dataset.demos[demo]
+    suite = Suite.parse(info.suite)
+    task = get_task(suite, PaperIndex(suite, info.paper_index))
+    subtask = task.subtasks[info.subtask_starts.index(info.subtask_start(t))]
+    frames = dataset.window_frames(demo, t)[0]
+    return subtask, int(np.sum(frames == frames[0])) - 1
+
+
 def open_loop(policy: Any, data: str | Path, windows: int = 64, history: int = 10,
               stride: int = 10, seed: int = 0) -> dict[str, Any]:
     """Chunk errors of ``policy`` on ``windows`` random windows of ``data`` (see module doc)."""
-    from comani.tasks import PaperIndex, Suite, get_task
     from policies.common.dataset import WindowDataset
 
     keys = sorted(set(policy.observation_keys) | {"eef_pos"})
@@ -50,14 +63,8 @@ def open_loop(policy: Any, data: str | Path, windows: int = 64, history: int = 1
     errors, holds, gripper_ok, progress = [], [], [], []
     for item in picks:
         sample = dataset[int(item)]
-        demo, t = (int(v) for v in sample["index"])
-        info = dataset.demos[demo]
-        suite = Suite.parse(info.suite)
-        task = get_task(suite, PaperIndex(suite, info.paper_index))
-        subtask = task.subtasks[info.subtask_starts.index(info.subtask_start(t))]
+        subtask, first = window_subtask(dataset, sample)
         policy.reset(subtask.instruction, subtask)
-        frames = dataset.window_frames(demo, t)[0]
-        first = int(np.sum(frames == frames[0])) - 1  # a window clamped at 0 repeats frame 0
         for i in range(first, history):  # the policy builds its own history, one call each
             out = policy.infer({k: sample["obs"][k][i] for k in keys})
         predicted = np.asarray(out["actions"], float)

@@ -305,8 +305,14 @@ def verify(
 @dataset_app.command("add-obs")
 def add_obs(
     path: Annotated[Path, typer.Argument(help="Dataset HDF5 file (left unchanged).")],
-    obs: Annotated[str, typer.Option("--obs", help="Keys to render: rgb,depth,scene_points.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Where to write the copy.")],
+    obs: Annotated[str, typer.Option("--obs", help="Keys to render: rgb,depth,scene_points.")
+                   ] = "",
+    point_mode: Annotated[
+        str | None,
+        typer.Option("--point-mode", help="Re-perceive patient/target points: sample, or track "
+                     "(the same surface points all episode; Point Policy trains on these)."),
+    ] = None,
     per_task: Annotated[
         int | None,
         typer.Option("--per-task", min=1, help="Keep only the first N demos of each task."),
@@ -316,7 +322,8 @@ def add_obs(
         typer.Option("--image-size", min=16, help="Image side (default: the dataset's)."),
     ] = None,
 ) -> None:
-    """Render extra observations (images, scene points) from the stored states into a copy."""
+    """Render extra observations (images, scene points) from the stored states into a copy;
+    ``--point-mode track`` re-perceives the entity points as tracks."""
     from rich.console import Console
     from rich.progress import Progress
 
@@ -331,7 +338,8 @@ def add_obs(
         with Progress(*Progress.get_default_columns(), console=console) as progress:
             bar = progress.add_task("rendering", total=total)
             report = add_observations(path, out, keys, per_task=per_task, image_size=image_size,
-                                      on_demo=lambda _: progress.advance(bar))
+                                      on_demo=lambda _: progress.advance(bar),
+                                      point_mode=point_mode)
     except (DatasetError, ValueError) as exc:
         _fail(str(exc))
     console.print(f"[green]{report.demos} demos ({report.steps} steps) with "

@@ -60,31 +60,9 @@ for _name in COMMAND_MODULES:
     importlib.import_module(_name).register(app)
 
 
-#: Builtin errors that CoMani's own code still raises for some user mistakes (``raise
-#: ValueError(...)`` not yet turned into a :class:`~comani.errors.CoManiError` subclass). They
-#: are shown as one line only when CoMani's code raised them; the same types raised inside a
-#: library (numpy, torch, h5py, ...) are bugs and keep their traceback.
-_BUILTIN_USER_ERRORS = (ValueError, LookupError, FileNotFoundError, PermissionError)
-#: Top-level packages whose frames count as CoMani's own code.
-_OWN_PACKAGES = frozenset({"comani", "policies", "cli"})
-
-
-def _raised_by_own_code(exc: BaseException) -> bool:
-    """Whether the innermost Python frame of ``exc``'s traceback is in a CoMani package."""
-    tb = exc.__traceback__
-    if tb is None:
-        return False
-    while tb.tb_next is not None:
-        tb = tb.tb_next
-    module = str(tb.tb_frame.f_globals.get("__name__", ""))
-    return module.partition(".")[0] in _OWN_PACKAGES
-
-
 def is_user_error(exc: BaseException) -> bool:
     """A mistake in what the user typed or pointed at (printed as one line), not a bug."""
-    if isinstance(exc, CoManiError):
-        return True
-    return isinstance(exc, _BUILTIN_USER_ERRORS) and _raised_by_own_code(exc)
+    return isinstance(exc, CoManiError)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -27,6 +27,7 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
+from comani.errors import CoManiValueError
 from comani.protocol import ACTION_DIM, PROPRIO_KEYS
 from comani.tasks.ids import PaperIndex
 from comani.tasks.registry import Subtask, Task, get_task, suite_tasks
@@ -71,8 +72,8 @@ def observation_space(keys: Iterable[str], n_objects: int, image_size: int) -> s
     wanted = (PROPRIO_KEYS - {"object_names"}) | frozenset(keys)
     unknown = wanted - shapes.keys()
     if unknown:
-        raise ValueError(f"observation keys {sorted(unknown)} have no fixed-shape gymnasium "
-                         f"space; choose from {sorted(shapes)}")
+        raise CoManiValueError(f"observation keys {sorted(unknown)} have no fixed-shape gymnasium "
+                               f"space; choose from {sorted(shapes)}")
     return spaces.Dict({key: shapes[key] for key in sorted(wanted)})
 
 
@@ -97,7 +98,7 @@ class CoManiGymEnv(gymnasium.Env):
 
         self.task = get_task(Suite.parse(suite), PaperIndex(Suite.parse(suite), paper_index))
         if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode {render_mode!r} is not supported; use 'rgb_array'")
+            raise CoManiValueError(f"render_mode {render_mode!r} is not supported; use 'rgb_array'")
         self.render_mode = render_mode
         self.image_size = int(image_size)
         self._keys = frozenset(observation_keys) - PROPRIO_KEYS
@@ -129,8 +130,8 @@ class CoManiGymEnv(gymnasium.Env):
         if init_index is None:
             init_index = int(self.np_random.integers(n_scenes))
         if not 0 <= int(init_index) < n_scenes:
-            raise ValueError(f"init_index {init_index} is outside 0..{n_scenes - 1} "
-                             f"({self.task.suite.title} has {n_scenes} initial scenes)")
+            raise CoManiValueError(f"init_index {init_index} is outside 0..{n_scenes - 1} "
+                                   f"({self.task.suite.title} has {n_scenes} initial scenes)")
         self.init_index = int(init_index)
         obs = env.reset(self.task, self.init_index)
         world = env.world_state()

@@ -6,6 +6,8 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
+from comani.errors import CoManiLookupError
+
 
 def load_target(target: str) -> Any:
     """Import ``module`` and return its ``attribute`` for ``"module:attribute"``."""
@@ -14,4 +16,4 @@ def load_target(target: str) -> Any:
     try:
         return getattr(module, attr)
     except AttributeError:
-        raise LookupError(f"{module_name} has no attribute {attr!r}") from None
+        raise CoManiLookupError(f"{module_name} has no attribute {attr!r}") from None

@@ -22,6 +22,7 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
+from comani.errors import CoManiValueError
 from comani.gym import CoManiGymEnv
 from comani.tasks.registry import suite_tasks
 from comani.tasks.vocabulary import Suite
@@ -49,7 +50,9 @@ class LeRobotCoManiEnv(gymnasium.Wrapper):
     def __init__(self, suite: str, paper_index: int, *, obs_type: str = "pixels_agent_pos",
                  image_size: int = 128, max_steps: int | None = None) -> None:
         if obs_type not in OBS_TYPES:
-            raise ValueError(f"obs_type {obs_type!r} is unknown; choose {' or '.join(OBS_TYPES)}")
+            raise CoManiValueError(
+                f"obs_type {obs_type!r} is unknown; choose {' or '.join(OBS_TYPES)}"
+            )
         keys = ("rgb",) if obs_type == "pixels_agent_pos" else ()
         super().__init__(CoManiGymEnv(suite, paper_index, observation_keys=keys,
                                       image_size=image_size, max_steps=max_steps))

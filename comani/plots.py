@@ -17,6 +17,7 @@ import numpy as np
 import pandas as pd
 
 from comani import metrics
+from comani.errors import CoManiFileNotFoundError, CoManiValueError
 from comani.tasks.registry import suite_tasks
 from comani.tasks.vocabulary import Split, Suite
 
@@ -211,7 +212,9 @@ def plot_runs(run_dirs: Sequence[str | Path], out_dir: str | Path,
 def load_training_log(train_dir: str | Path) -> pd.DataFrame:
     path = Path(train_dir) / "metrics.jsonl"
     if not path.is_file():
-        raise FileNotFoundError(f"{path} not found: point at a `comani train --out` directory")
+        raise CoManiFileNotFoundError(
+            f"{path} not found: point at a `comani train --out` directory"
+        )
     rows = []
     for line in path.read_text().splitlines():
         try:
@@ -219,7 +222,7 @@ def load_training_log(train_dir: str | Path) -> pd.DataFrame:
         except json.JSONDecodeError:
             continue  # a line cut off by a kill: the curve before it is still good
     if not rows:
-        raise ValueError(f"{path} holds no logged steps yet")
+        raise CoManiValueError(f"{path} holds no logged steps yet")
     return pd.DataFrame(rows)
 
 

@@ -21,7 +21,7 @@ import json
 from collections.abc import Callable
 from typing import Any
 
-from comani.errors import CoManiError
+from comani.errors import CoManiError, CoManiValueError
 from comani.importing import load_target
 
 #: name -> factory ``make_policy(checkpoint=None, variant=None, **kwargs) -> Policy``
@@ -155,7 +155,7 @@ def parse_policy_args(pairs: list[str]) -> dict[str, Any]:
     for pair in pairs:
         key, sep, value = pair.partition("=")
         if not sep or not key.strip():
-            raise ValueError(f"--policy-arg needs KEY=VALUE, got {pair!r}")
+            raise CoManiValueError(f"--policy-arg needs KEY=VALUE, got {pair!r}")
         try:
             kwargs[key.strip()] = json.loads(value)
         except json.JSONDecodeError:

@@ -35,6 +35,14 @@ key                    shape       meaning
 Only what a policy lists in :attr:`Policy.observation_keys` is guaranteed to be present: the
 evaluator renders and perceives only what someone reads.
 
+A policy may also declare ``point_mode`` (optional; default ``"sample"``): how its
+``patient_points`` / ``target_points`` are perceived. ``"sample"`` draws fresh visible points at
+every call (GraphPoint); ``"track"`` keeps the same surface points on each entity for the whole
+episode, moved rigidly with it (persistent correspondences, as Point Policy's tracker gives).
+The evaluator perceives with that mode and records it in the run's identity; so that the run
+knows it before a worker builds the policy, the registered factory (``make_policy``) declares
+the same attribute (:func:`declared_point_mode`).
+
 Actions are 7-vectors: absolute TCP target position (3, world), absolute orientation as an
 axis-angle vector (3, world), and the gripper command in [-1, 1] (+1 closes).
 """
@@ -50,6 +58,9 @@ from comani.errors import CoManiError
 from comani.tasks.registry import Subtask
 
 ACTION_DIM = 7
+#: How entity points are perceived (``comani.sim.perception.POINT_MODES``, which must agree).
+POINT_MODES = ("sample", "track")
+DEFAULT_POINT_MODE = "sample"
 
 #: Keys that cost nothing to provide (read off the simulator state).
 PROPRIO_KEYS = frozenset(
@@ -70,6 +81,7 @@ class Policy(Protocol):
     """What the evaluator talks to."""
 
     #: Observation keys this policy reads (beyond the proprioceptive ones, which always come).
+    #: Optional, not part of the check: ``point_mode`` ("sample" or "track", see above).
     observation_keys: frozenset[str]
 
     def reset(self, instruction: str, graph: Subtask) -> None:
@@ -77,6 +89,19 @@ class Policy(Protocol):
 
     def infer(self, obs: Mapping[str, Any]) -> dict[str, Any]:
         """Return ``{"actions": (H, 7) array}`` and optionally ``"progress"`` in [0, 1]."""
+
+
+class PointModeError(CoManiError, ValueError):
+    """A policy declares a point mode that perception does not have."""
+
+
+def declared_point_mode(policy: Any) -> str:
+    """The ``point_mode`` a policy (or its factory) declares; ``"sample"`` when it says none."""
+    mode = getattr(policy, "point_mode", DEFAULT_POINT_MODE)
+    if mode not in POINT_MODES:
+        raise PointModeError(f"point_mode {mode!r} of {type(policy).__name__} is not one of "
+                             f"{', '.join(POINT_MODES)}")
+    return str(mode)
 
 
 class PolicyOutputError(CoManiError, ValueError):

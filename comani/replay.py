@@ -155,7 +155,7 @@ class EpisodeReplay:
 
     def __init__(self, final_path: Path, *, keep: str, **recorder_kwargs: Any) -> None:
         if keep not in ("all", "failures"):
-            raise ValueError(f"unknown record mode {keep!r}; choose one of: all, failures")
+            raise ReplayError(f"unknown record mode {keep!r}; choose one of: all, failures")
         self.final_path = Path(final_path)
         self.keep = keep
         partial = self.final_path.with_name(f".{self.final_path.stem}.partial.rrd")

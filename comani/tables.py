@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import pandas as pd
 
 from comani import metrics
+from comani.errors import CoManiValueError
 from comani.tasks import Split, Suite, suite_tasks
 from comani.tasks.leakage import (
     LEAKAGE_FOOTNOTE,
@@ -245,8 +246,8 @@ def build_table(
     notes: list[str] = []
     if suite is Suite.SEQ:
         if sr3 not in SR3_DEFINITIONS:
-            raise ValueError(f"unknown SR_3 definition {sr3!r}; choose one of: "
-                             f"{', '.join(SR3_DEFINITIONS)}")
+            raise CoManiValueError(f"unknown SR_3 definition {sr3!r}; choose one of: "
+                                   f"{', '.join(SR3_DEFINITIONS)}")
         seq_metrics = ("sr_2_ordered_prefix", SR3_DEFINITIONS[sr3], "pr")
         columns = _seq_columns(seq_metrics)
         title = f"{suite.title} SR₂, SR₃ ({sr3.replace('_', ' ')}) and PR (%)"
@@ -258,7 +259,7 @@ def build_table(
     else:
         metric = metric or DEFAULT_METRIC[suite]
         if metric not in ("sr", "acsr"):
-            raise ValueError(f"{suite.title} tables show sr or acsr, not {metric!r}")
+            raise CoManiValueError(f"{suite.title} tables show sr or acsr, not {metric!r}")
         columns = _atomic_columns(suite, metric)
         if suite is Suite.MOD and metric == "sr" and episodes is not None and not episodes.empty:
             columns = _with_acsr_means(columns)
@@ -291,12 +292,12 @@ def build_table(
 def _reference_rows(reference: str, suite: Suite, columns: Sequence[Column], notes: list[str],
                     sr3: str, switch_column: bool) -> list[Row]:
     if reference not in REFERENCE_TABLES:
-        raise ValueError(f"unknown reference {reference!r}; choose one of: "
-                         f"{', '.join(REFERENCE_TABLES)}")
+        raise CoManiValueError(f"unknown reference {reference!r}; choose one of: "
+                               f"{', '.join(REFERENCE_TABLES)}")
     table = REFERENCE_TABLES[reference].get(suite)
     if table is None:
-        raise ValueError(f"--reference {reference} has no {suite.title} table; the paper's "
-                         "ablations (Table V) are on CoMani-Mod only")
+        raise CoManiValueError(f"--reference {reference} has no {suite.title} table; the paper's "
+                               "ablations (Table V) are on CoMani-Mod only")
     wanted = {c.metric for c in columns}
     if not wanted & _PAPER_METRICS[table]:
         shown = ", ".join(sorted(_PAPER_METRICS[table]))
@@ -327,7 +328,7 @@ def build_tables(episodes: pd.DataFrame | None, suites: Iterable[Suite | str] | 
     chosen = [Suite.parse(s) for s in suites] if suites else [s for s in Suite
                                                                 if s.value in present]
     if not chosen:
-        raise ValueError("nothing to tabulate: give runs, or --suite with --reference")
+        raise CoManiValueError("nothing to tabulate: give runs, or --suite with --reference")
     return [build_table(episodes, s, **options) for s in chosen]
 
 

@@ -37,7 +37,7 @@ from urllib.parse import urlparse
 
 import numpy as np
 
-from comani.errors import CoManiError
+from comani.errors import CoManiError, CoManiValueError
 from comani.evaluation.errors import InfrastructureError
 from comani.protocol import Policy
 from comani.tasks import Action, Entity, Modifier, PaperIndex, Subtask, Suite
@@ -137,10 +137,12 @@ class RemotePolicy:
     def __init__(self, url: str = DEFAULT_URL, *, variant: str = "comani",
                  timeout_s: float = 60.0) -> None:
         if variant not in VARIANTS:
-            raise ValueError(f"unknown remote variant {variant!r}; choose one of: "
-                             f"{', '.join(VARIANTS)}")
+            raise CoManiValueError(f"unknown remote variant {variant!r}; choose one of: "
+                                   f"{', '.join(VARIANTS)}")
         if urlparse(url).scheme not in ("ws", "wss"):
-            raise ValueError(f"policy server URL must start with ws:// or wss://, got {url!r}")
+            raise CoManiValueError(
+                f"policy server URL must start with ws:// or wss://, got {url!r}"
+            )
         self.url, self.variant, self.timeout_s = url, variant, timeout_s
         self._prompt = ""
         self._last_id = 0

@@ -61,3 +61,40 @@ def test_add_obs_refuses_unknown_keys_and_overwriting_its_input(tmp_path):
         add_observations(tmp_path / "a.hdf5", tmp_path / "b.hdf5", ["normals"])
     with pytest.raises(ValueError, match="is the input file"):
         add_observations(tmp_path / "a.hdf5", tmp_path / "a.hdf5", ["rgb"])
+
+
+@pytest.mark.sim
+def test_add_obs_point_mode_track_writes_tracks_at_the_evaluator_cadence(tmp_path):
+    """``--point-mode track``: the entity points of an unmoved scene are the same surface points
+    at every frame of one cadence phase (frames 0, 10, 20), freshly drawn per phase, and the
+    copy says it holds tracks."""
+    pytest.importorskip("mujoco")
+    from comani.datagen.observations import add_observations, dataset_point_mode
+
+    states, xml = _env_states(21)
+    src = tmp_path / "mod.hdf5"
+    env_args = {"env_name": "CoMani-mod", "type": 1,
+                "env_kwargs": {"suite": "mod", "control": "absolute", "image_size": 32}}
+    base = make_demo(task_index=0, length=21, seed=0)
+    with DatasetWriter(src, env_args=env_args, suite="mod", scene_set_version="t") as writer:
+        writer.add(Demo(actions=base.actions, states=states, obs=base.obs, meta=base.meta,
+                        model_file=xml))
+    out = tmp_path / "mod-tracks.hdf5"
+    report = add_observations(src, out, [], point_mode="track")
+    assert set(report.keys) == {"patient_points", "target_points"}
+    assert dataset_point_mode(src) == "sample" and dataset_point_mode(out) == "track"
+    with Dataset(out) as ds:
+        assert ds.check() == []
+        points = ds.demo("demo_0").obs["patient_points"]
+        np.testing.assert_array_equal(points[10], points[0])
+        np.testing.assert_array_equal(points[20], points[0])
+        assert not np.array_equal(points[1], points[0])  # another phase, its own draw
+        assert len(np.unique(points[0], axis=0)) > 16  # drawn on the surface (32 px images)
+        assert ds.meta["obs_added"]["keys"] == ["patient_points", "target_points"]
+
+
+def test_add_obs_refuses_an_unknown_point_mode(tmp_path):
+    from comani.datagen.observations import add_observations
+
+    with pytest.raises(ValueError, match="--point-mode 'tracks': choose one of sample, track"):
+        add_observations(tmp_path / "a.hdf5", tmp_path / "b.hdf5", [], point_mode="tracks")

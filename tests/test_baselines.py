@@ -51,8 +51,11 @@ def _write_dataset(path: Path, demos: int = 2, length: int = T, image: int = 32,
     rng = np.random.default_rng(0)
     with h5py.File(path, "w") as handle:
         data = handle.create_group("data")
+        # labelled track-mode, as `add-obs --point-mode track` writes, so that Point Policy's
+        # trainer takes it (the points themselves are random)
         data.attrs["env_args"] = json.dumps({"env_name": "CoMani-mod", "type": 1,
-                                             "env_kwargs": {}})
+                                             "env_kwargs": {},
+                                             "perception": {"point_mode": "track"}})
         data.attrs["comani"] = json.dumps({"version": 1, "suite": "mod", "scene_set_version": 1})
         data.attrs["total"] = demos * length
         names = []

@@ -10,6 +10,7 @@ import pytest
 
 from cli.main import main
 from comani import __version__
+from comani.errors import CoManiError
 
 SUBTASK_KEYS = {"action", "modifier", "patient", "target"}
 
@@ -166,14 +167,29 @@ def test_a_library_bug_keeps_its_traceback(capsys, monkeypatch):
         main(["fail"])
 
 
-def test_a_bare_value_error_raised_by_comani_code_is_still_one_line(capsys, monkeypatch):
-    """Until every such raise is a CoManiError subclass, CoMani's own ``raise ValueError`` for
-    a user mistake stays one line (here: a task number of another suite)."""
+def test_a_bare_value_error_raised_by_comani_code_keeps_its_traceback(capsys, monkeypatch):
+    """Only a CoManiError is a user mistake: a bare ValueError, even one CoMani's own code
+    raises (here an internal invariant of the statistics), is a bug and is raised."""
+    from comani.metrics import wilson_interval
+
+    _app_raising(monkeypatch, lambda: wilson_interval(0, 0))
+    with pytest.raises(ValueError, match="at least one episode") as raised:
+        main(["fail"])
+    assert not isinstance(raised.value, CoManiError)
+    assert capsys.readouterr().err == ""
+
+
+def test_a_comani_value_error_for_a_user_mistake_is_one_line(capsys, monkeypatch):
+    """A user mistake CoMani reports (a task number of another suite) is a CoManiError that
+    still is a ValueError for ``except ValueError`` callers, and prints as one line."""
     from comani.tasks import PaperIndex, Suite, get_task
 
+    with pytest.raises(ValueError) as raised:
+        get_task(Suite.MOD, PaperIndex(Suite.ACT, 1))
+    assert isinstance(raised.value, CoManiError)
     _app_raising(monkeypatch, lambda: get_task(Suite.MOD, PaperIndex(Suite.ACT, 1)))
     code, _, err = run(capsys, "fail")
-    assert code == 2 and err.startswith("Error: ") and "belongs to suite act" in err
+    assert code == 2 and err == f"Error: {raised.value}\n" and "belongs to suite act" in err
 
 
 def test_comani_debug_shows_the_traceback_of_user_errors(monkeypatch):

@@ -4,6 +4,7 @@ entity graph), the action spaces of every baseline, and the one-declaration base
 from __future__ import annotations
 
 import importlib
+import json
 import subprocess
 import sys
 from dataclasses import replace
@@ -51,13 +52,23 @@ def _add_pixels_and_cloud(path: Path) -> Path:
     return path
 
 
+def _label_track_points(path: Path) -> Path:
+    """Label the entity points track-mode, as ``add-obs --point-mode track`` does, so that
+    Point Policy's trainer takes the file (the synthetic points are not re-perceived)."""
+    with h5py.File(path, "a") as handle:
+        env_args = json.loads(handle["data"].attrs["env_args"])
+        env_args["perception"] = {**env_args.get("perception", {}), "point_mode": "track"}
+        handle["data"].attrs["env_args"] = json.dumps(env_args)
+    return path
+
+
 @pytest.fixture(scope="module")
 def dataset_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Scripted demos of two CoMani-Mod tasks (an ``on`` and a ``right`` modifier)."""
     tasks = [get_task(Suite.MOD, PaperIndex(Suite.MOD, i)) for i in (0, 2)]
     path = tmp_path_factory.mktemp("new_baselines") / "synthetic.hdf5"
-    return _add_pixels_and_cloud(write_synthetic_dataset(path, tasks, demos_per_task=2,
-                                                         length=24))
+    return _label_track_points(_add_pixels_and_cloud(
+        write_synthetic_dataset(path, tasks, demos_per_task=2, length=24)))
 
 
 @pytest.fixture(scope="module")
@@ -346,3 +357,104 @@ def test_cli_refuses_a_bad_action_space_in_one_line(capsys, dataset_path: Path, 
     assert code == 2 and "Traceback" not in err
     assert message in " ".join(err.split())
     assert not (tmp_path / "run").exists()  # refused before any training started
+
+
+# -- Point Policy's points are tracks -----------------------------------------------------------
+
+
+def test_point_policy_declares_track_points_on_the_policy_and_its_factory() -> None:
+    from comani.protocol import declared_point_mode
+    from policies.registry import resolve
+
+    factory = resolve("point_policy", POLICIES, "policy")
+    assert declared_point_mode(factory) == "track"
+    with pytest.warns(UserWarning, match="UNTRAINED"):
+        policy = factory(config="tiny")
+    assert declared_point_mode(policy) == "track"
+    others = [name for name in ALL if name != "point_policy"]
+    assert {declared_point_mode(resolve(name, POLICIES, "policy")) for name in others} == {
+        "sample"}
+
+
+def test_point_policy_refuses_data_without_track_points_naming_the_command(
+        capsys, rotate_path: Path, tmp_path: Path) -> None:
+    from cli.main import main
+    from comani.datagen.observations import dataset_point_mode
+
+    assert dataset_point_mode(rotate_path) == "sample"  # write_synthetic_dataset's default
+    code = main(["train", "--policy", "point_policy", "--data", str(rotate_path), "--config",
+                 "tiny", "--steps", "1", "--out", str(tmp_path / "run")])
+    err = " ".join(capsys.readouterr().err.split())
+    assert code == 2 and "Traceback" not in err, err
+    assert "sample-mode entity points" in err
+    assert f"comani dataset add-obs {rotate_path} --point-mode track" in err
+    assert not (tmp_path / "run").exists()
+
+
+_EPISODE_CALLS: list[dict[str, object]] = []
+
+
+def _episode_noting_the_point_mode(env, policy, task, init_index, **kwargs):
+    """The fake rollout, noting which point mode the worker asked for and the policy declared."""
+    from comani.evaluation import fakes
+
+    _EPISODE_CALLS.append({"asked": kwargs.pop("point_mode", "sample"),
+                           "declared": getattr(policy, "point_mode", "sample")})
+    return fakes.run_episode(env, fakes.FakePolicy(), task, init_index, **kwargs)
+
+
+@pytest.mark.parametrize(("policy", "mode"), [("point_policy", "track"), ("act", "sample")])
+def test_the_runner_perceives_a_policy_in_the_point_mode_it_declares(
+        tmp_path: Path, policy: str, mode: str) -> None:
+    from comani.evaluation import fakes
+    from comani.evaluation.records import EPISODES_FILE, RUN_FILE, read_episodes
+    from comani.evaluation.runner import evaluate
+
+    _EPISODE_CALLS.clear()
+    with pytest.warns(UserWarning, match="UNTRAINED"):
+        evaluate(policy, "mod", tasks="0", trials=2, out_dir=tmp_path, progress=False,
+                 env_factory=fakes.make_env, episode_fn=_episode_noting_the_point_mode,
+                 policy_kwargs={"config": "tiny"})
+    assert len(_EPISODE_CALLS) == 2
+    assert all(call == {"asked": mode, "declared": mode} for call in _EPISODE_CALLS)
+    # part of what was run; written only where it is not the default (older records stay)
+    records = read_episodes(tmp_path / EPISODES_FILE)
+    written = {mode} if mode == "track" else {None}
+    assert {r["config"].get("point_mode") for r in records} == written
+    assert json.loads((tmp_path / RUN_FILE).read_text()).get("point_mode") in written
+    if mode == "track":  # a run from before tracks (sampled points) is not extended
+        from comani.evaluation.records import RunConflictError
+
+        for name in (RUN_FILE, EPISODES_FILE):
+            lines = (tmp_path / name).read_text().replace(', "point_mode": "track"', "")
+            (tmp_path / name).write_text(lines.replace('"point_mode": "track",', ""))
+        with pytest.raises(RunConflictError, match="point_mode: 'sample' there, 'track' now"):
+            evaluate(policy, "mod", tasks="0", trials=3, out_dir=tmp_path, progress=False,
+                     env_factory=fakes.make_env, episode_fn=_episode_noting_the_point_mode,
+                     policy_kwargs={"config": "tiny"})
+
+
+@pytest.mark.sim
+def test_point_policy_is_evaluated_on_track_mode_points(tmp_path: Path) -> None:
+    """The real rollout: the untrained tiny Point Policy's entity points are tracks."""
+    pytest.importorskip("mujoco")
+    from comani.evaluation.runner import evaluate
+
+    _PERCEPTION_SEEN.clear()
+    with pytest.warns(UserWarning, match="UNTRAINED"):
+        evaluate("point_policy", "mod", tasks="0", trials=1, max_steps=20, out_dir=tmp_path,
+                 progress=False, policy_kwargs={"config": "tiny"},
+                 episode_fn=_real_episode_noting_the_perception)
+    (mode, status), = _PERCEPTION_SEEN
+    assert mode == "track" and status["bowl"].startswith("track ("), status
+
+
+_PERCEPTION_SEEN: list[tuple[str, dict[str, str]]] = []
+
+
+def _real_episode_noting_the_perception(env, policy, task, init_index, **kwargs):
+    from comani.evaluation.rollout import run_episode
+
+    result = run_episode(env, policy, task, init_index, **kwargs)
+    _PERCEPTION_SEEN.append((env.perception.mode, dict(env.perception.status)))
+    return result

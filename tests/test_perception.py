@@ -302,6 +302,36 @@ def test_track_mode_keeps_the_same_surface_points_and_marks_occlusion(env):
 
 
 @pytest.mark.sim
+def test_track_mode_marks_the_points_another_object_hides(env):
+    """The real oracle, a real occluder: the cream cheese set between the camera and the bowl
+    hides some of the bowl's tracked points; they stay where they were and are marked hidden,
+    exactly those whose pixel now shows the cheese."""
+    from comani.sim.model_index import OWNER_ID
+    from comani.sim.robosuite_model import DEFAULT_CAMERA
+
+    perception = Perception(mode="track", views=("shoulder",), rng=np.random.default_rng(0))
+    env.reset(suite_tasks("mod")[0], 0)
+    bowl, cheese = Entity.BOWL, Entity.CREAM_CHEESE
+    first = _perceive(perception, env, POINTS_AND_FRAME)
+    assert perception.visibility[bowl.value].all()
+    camera_pos = first["cam_extrinsics"][:3, 3]
+    bowl_pos = env.entity_pose(bowl).pos
+    _move_entity(env, cheese, bowl_pos + 0.3 * (camera_pos - bowl_pos)
+                 - env.entity_pose(cheese).pos)
+    env.step_count += 10
+    hidden_by_cheese = _perceive(perception, env, POINTS_AND_FRAME)
+    np.testing.assert_array_equal(hidden_by_cheese["patient_points"], first["patient_points"])
+    seen = perception.visibility[bowl.value]
+    assert 0 < seen.sum() < len(seen), perception.status
+    frame = env.cameras.render(frozenset({"segmentation"}), camera=DEFAULT_CAMERA)
+    uv = frame.camera.project(first["patient_points"])
+    owners = frame.segmentation[np.floor(uv[:, 1]).astype(int), np.floor(uv[:, 0]).astype(int)]
+    assert np.all(owners[~seen] == OWNER_ID[cheese.value])
+    assert np.all(owners[seen] == OWNER_ID[bowl.value])
+    env.reset(suite_tasks("mod")[0], 0)
+
+
+@pytest.mark.sim
 @pytest.mark.parametrize("views", [("front",), ("wrist",), ("shoulder", "front", "wrist")])
 def test_other_views_give_points_on_the_object_in_the_reference_frame(env, views):
     task = suite_tasks("mod")[4]  # cream cheese on the plate
@@ -449,25 +479,37 @@ class _StateRecorder:
 
 @pytest.mark.sim
 @pytest.mark.slow
-def test_datasets_are_perceived_exactly_as_the_evaluator_perceives(env):
+@pytest.mark.parametrize("point_mode", ["sample", "track"])
+def test_datasets_are_perceived_exactly_as_the_evaluator_perceives(env, point_mode):
     """The same states through the dataset path give the evaluator's observations at its calls
-    (here through the descent onto the cream cheese, where the arm hides it)."""
+    (here through the descent onto the cream cheese, where the arm hides it), in either point
+    mode: ``track`` is how a policy declaring ``point_mode = "track"`` is evaluated and how
+    ``add-obs --point-mode track`` perceives its training data."""
     from comani.datagen.observations import perceive_states
     from comani.evaluation.rollout import run_episode
 
     task, init = suite_tasks("mod")[4], 3
     policy, recorder = _RecordingPolicy(env), _StateRecorder(env)
     # the shoulder view alone: the arm hides the cheese in the descent, so tracks are used
-    run_episode(env, policy, task, init, max_steps=120, recorder=recorder, perception="shoulder")
+    run_episode(env, policy, task, init, max_steps=120, recorder=recorder, perception="shoulder",
+                point_mode=point_mode)
+    assert env.perception.mode == point_mode
     plain = _RecordingPolicy(env)  # without a recorder: the same calls, the same points
-    run_episode(env, plain, task, init, max_steps=120, perception="shoulder")
+    run_episode(env, plain, task, init, max_steps=120, perception="shoulder",
+                point_mode=point_mode)
     assert plain.calls.keys() == policy.calls.keys() and len(policy.calls) >= 10
     states = [recorder.states[t] for t in range(max(recorder.states) + 1)]
     env.set_subtask(task.subtasks[0])
     dataset = perceive_states(env, states, sorted(policy.observation_keys),
                               perception_seed=[env.seed, init])
-    cheese = [status["cream_cheese"].split()[0] for status in policy.statuses]
-    assert "seen" in cheese and "tracked" in cheese, cheese
+    cheese = [status["cream_cheese"] for status in policy.statuses]
+    if point_mode == "sample":
+        kinds = [status.split()[0] for status in cheese]
+        assert "seen" in kinds and "tracked" in kinds, cheese
+    else:  # one set of surface points, some of them hidden by the arm in the descent
+        assert all(status.startswith("track (") for status in cheese), cheese
+        visible = [int(status.split("(")[1].split("/")[0]) for status in cheese]
+        assert max(visible) >= 24 and min(visible) < max(visible), cheese
     for step, seen in policy.calls.items():
         for key, value in seen.items():
             np.testing.assert_array_equal(plain.calls[step][key], value, err_msg=key)

@@ -303,3 +303,35 @@ def test_open_loop_scores_a_progress_head_against_the_labels(act_file: Path) -> 
     result = open_loop(AlwaysDone(), act_file, windows=8, history=3, stride=2)
     assert 0.0 < result["progress_mae"] <= 1.0
     assert result["progress_above_0.9_while_label_below_0.8"] == 1.0
+
+
+# -- object following near the grasp (benchmarks/object_following.py) ------------------------
+
+class _AimAtPatient(_HoldPolicy):
+    """Sends the TCP to the patient points' centroid (world frame): follows the object."""
+
+    observation_keys = frozenset({"patient_points", "cam_extrinsics"})
+
+    def infer(self, obs: dict) -> dict:
+        extrinsics = np.asarray(obs["cam_extrinsics"], float)
+        centroid = np.asarray(obs["patient_points"], float).mean(axis=0)
+        actions = np.zeros((10, 7))
+        actions[:, :3] = extrinsics[:3, :3] @ centroid + extrinsics[:3, 3]
+        return {"actions": actions}
+
+
+def test_object_following_tells_a_follower_from_a_policy_that_ignores_the_points(
+        act_file: Path) -> None:
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from object_following import object_following
+
+    follower = object_following(_AimAtPatient(), act_file, windows=4, history=3, stride=2,
+                                lead_steps=2)
+    assert follower["windows"] >= 1
+    assert follower["gain"]["all_frames"]["mean"] == pytest.approx(1.0, abs=1e-3)
+    assert follower["gain"]["current_frame"]["mean"] == pytest.approx(1.0, abs=1e-3)
+    ignorer = object_following(_HoldPolicy(), act_file, windows=4, history=3, stride=2,
+                               lead_steps=2)
+    assert ignorer["gain"]["all_frames"]["mean"] == pytest.approx(0.0, abs=1e-9)

@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from comani.datagen.hdf5 import open_dataset
+from comani.datagen.hdf5 import DatasetError, open_dataset
 from comani.sim.robosuite_model import CONTROL_HZ
 
 CODEBASE_VERSION = "v3.0"
@@ -187,7 +187,7 @@ def export_lerobot(src: str | Path, out: str | Path,
         if writer is not None:
             writer.close()
     if not episodes:
-        raise ValueError(f"{src} holds no demos: nothing to export")
+        raise DatasetError(f"{src} holds no demos: nothing to export")
     info = {"codebase_version": CODEBASE_VERSION, "robot_type": "panda",
             "total_episodes": len(episodes), "total_frames": total, "total_tasks": len(tasks),
             "chunks_size": CHUNK_SIZE, "data_files_size_in_mb": DATA_FILE_SIZE_MB,

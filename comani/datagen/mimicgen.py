@@ -34,6 +34,7 @@ from comani.datagen.poses import (
     translation_only,
     yaw_only,
 )
+from comani.errors import CoManiValueError
 from comani.tasks import Action, Entity, Modifier, Subtask
 
 
@@ -409,8 +410,8 @@ def run_attempt(sources: Sequence[SourceDemo], scene: Scene, config: GenerationC
     n_segments = len(sources[0].segments)
     if any(len(s.segments) != n_segments for s in sources):
         counts = sorted({len(s.segments) for s in sources})
-        raise ValueError(f"source demos disagree on the number of segments ({counts}); "
-                         "re-record them or pass sources of one subtask only")
+        raise CoManiValueError(f"source demos disagree on the number of segments ({counts}); "
+                               "re-record them or pass sources of one subtask only")
     low, high = config.boundary_offset
     shifted = [s.with_boundary_offsets(rng.integers(low, high + 1, n_segments - 1).tolist())
                for s in sources]

@@ -8,7 +8,12 @@ per phase ``t mod stride``), and with the per-step random draws of step ``t``. A
 (frames ``t, t - stride, ...``: GraphPoint's ``obs_stride``) is then exactly what an evaluator
 calling at those frames would have seen; the evaluator's own calls are phase 0.
 
-``add-obs`` renders extra observations for demos that were stored without them.
+``add-obs`` renders extra observations for demos that were stored without them, and with
+``point_mode="track"`` (``--point-mode track``) re-perceives the entity points as tracks: the
+same surface points on each entity all episode (``comani.sim.perception`` ``mode="track"``), at
+the same cadence, as the evaluator gives a policy that declares ``point_mode = "track"`` (Point
+Policy). The copy records the mode in ``env_args["perception"]["point_mode"]``
+(:func:`dataset_point_mode`), which such a policy's trainer checks.
 
 Images and scene point clouds dominate a dataset's size and its generation time, and only the
 image / point-cloud baselines need them. Because every demo stores its MuJoCo states, they can be
@@ -19,6 +24,7 @@ demos of each task, for a small training set on a CPU.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,7 +34,15 @@ import numpy as np
 
 from comani.datagen.hdf5 import OPTIONAL_OBS, Dataset, DatasetWriter, open_dataset
 from comani.datagen.verify import dataset_env, demo_task
-from comani.sim.perception import POINTS_PER_ENTITY, POLICY_CALL_STRIDE, world_from_body
+from comani.errors import CoManiValueError
+from comani.protocol import DEFAULT_POINT_MODE, POINT_MODES
+from comani.sim.perception import (
+    POINTS_PER_ENTITY,
+    POLICY_CALL_STRIDE,
+    perception_from_spec,
+    world_from_body,
+)
+from comani.sim.perception_spec import parse_perception
 
 #: Observation keys whose value depends on earlier observations (the entity tracks).
 ENTITY_POINT_KEYS = frozenset({"patient_points", "target_points"})
@@ -43,6 +57,17 @@ class AddObsReport:
     demos: int
     steps: int
     keys: tuple[str, ...]
+
+
+def dataset_point_mode(path: str | Path) -> str:
+    """How a dataset's entity points were perceived ("sample" unless it records "track")."""
+    import h5py
+
+    with h5py.File(path, "r") as handle:
+        data = handle.get("data")
+        raw = data.attrs.get("env_args", "{}") if data is not None else "{}"
+    perception = json.loads(raw).get("perception") or {}
+    return str(perception.get("point_mode", DEFAULT_POINT_MODE))
 
 
 def select_demos(dataset: Dataset, per_task: int | None) -> list[str]:
@@ -139,23 +164,36 @@ def render_observations(env: Any, states: np.ndarray, keys: Sequence[str]
 
 def add_observations(src: str | Path, out: str | Path, keys: Sequence[str],
                      per_task: int | None = None, image_size: int | None = None,
-                     on_demo: Callable[[str], None] | None = None) -> AddObsReport:
-    """Copy ``src`` to ``out`` with ``keys`` rendered for every kept demo."""
+                     on_demo: Callable[[str], None] | None = None,
+                     point_mode: str | None = None) -> AddObsReport:
+    """Copy ``src`` to ``out`` with ``keys`` rendered for every kept demo; ``point_mode``
+    re-perceives ``patient_points`` / ``target_points`` in that mode (see the module doc)."""
     keys = tuple(dict.fromkeys(keys))
     unknown = sorted(set(keys) - set(OPTIONAL_OBS))
-    if unknown or not keys:
-        raise ValueError(f"--obs must name some of {', '.join(OPTIONAL_OBS)} (got {list(keys)})")
+    if point_mode is not None and point_mode not in POINT_MODES:
+        raise CoManiValueError(f"--point-mode {point_mode!r}: choose one of "
+                               f"{', '.join(POINT_MODES)}")
+    if unknown or not (keys or point_mode):
+        raise CoManiValueError(
+            f"--obs must name some of {', '.join(OPTIONAL_OBS)} (got {list(keys)})"
+        )
     src, out = Path(src), Path(out)
     if src.resolve() == out.resolve():
-        raise ValueError(f"--out {out} is the input file; write the copy elsewhere")
+        raise CoManiValueError(f"--out {out} is the input file; write the copy elsewhere")
     with open_dataset(src) as dataset:
         env_kwargs = dict(dataset.env_args.get("env_kwargs", {}))
         if image_size is not None:
             env_kwargs["image_size"] = int(image_size)
         env = dataset_env(dataset, image_size=int(env_kwargs.get("image_size", 128)))
         env_args = {**dataset.env_args, "env_kwargs": env_kwargs}
+        entity_keys: tuple[str, ...] = ()
+        if point_mode is not None:
+            entity_keys = tuple(sorted(ENTITY_POINT_KEYS))
+            env.set_perception(perception_from_spec(parse_perception(None), mode=point_mode))
+            env_args["perception"] = {**dict(env_args.get("perception") or {}),
+                                      "point_mode": point_mode}
         meta = {k: v for k, v in dataset.meta.items() if k not in _WRITER_META}
-        meta["obs_added"] = {"keys": list(keys), "from": str(src)}
+        meta["obs_added"] = {"keys": [*keys, *entity_keys], "from": str(src)}
         valid = set(dataset.mask("valid"))
         names = select_demos(dataset, per_task)
         steps = 0
@@ -167,6 +205,10 @@ def add_observations(src: str | Path, out: str | Path, keys: Sequence[str],
                 demo = dataset.demo(name)
                 env.set_subtask(demo_task(demo).subtasks[0])
                 demo.obs.update(render_observations(env, demo.states, keys))
+                if entity_keys:  # as the evaluator perceives them (its cadence, its draws)
+                    demo.obs.update(perceive_states(
+                        env, demo.states, entity_keys,
+                        perception_seed=int(demo.meta.get("seed", 0))))
                 writer.add(demo, valid=name in valid)
                 steps += demo.num_samples
                 if on_demo is not None:
@@ -177,4 +219,4 @@ def add_observations(src: str | Path, out: str | Path, keys: Sequence[str],
         finally:
             env.close()
         writer.close()
-    return AddObsReport(out=out, demos=len(names), steps=steps, keys=keys)
+    return AddObsReport(out=out, demos=len(names), steps=steps, keys=(*keys, *entity_keys))

@@ -34,6 +34,7 @@ from comani.datagen.hdf5 import (
     OPTIONAL_OBS,
     REQUIRED_OBS,
     Dataset,
+    DatasetError,
     DatasetWriter,
     Demo,
     demo_meta,
@@ -275,9 +276,9 @@ class MimicGenFactory:
                 names = [n for n in ds.names if _same_task(ds.demo_meta(n), task)]
                 demos = [ds.demo(n, ["object_poses"]) for n in names]
             if not demos:
-                raise ValueError(f"{self.source_path} has no demos of {task.label} "
-                                 f"(code:{task.code_id.value}); record some, or drop --source "
-                                 "to use the scripted experts")
+                raise DatasetError(f"{self.source_path} has no demos of {task.label} "
+                                   f"(code:{task.code_id.value}); record some, or drop --source "
+                                   "to use the scripted experts")
             return [source_from_demo(d, task) for d in demos]
         path = self.parts / "sources" / f"{task.label}.hdf5"
         with file_lock(path.with_suffix(".lock")):

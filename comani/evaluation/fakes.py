@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from comani.errors import CoManiValueError
 from comani.evaluation.errors import InfrastructureError
 from comani.protocol import PROPRIO_KEYS, PolicyOutputError, validate_output
 from comani.sim.state import Pose, WorldState
@@ -53,8 +54,8 @@ class FakeEnv:
     def set_observation_keys(self, keys: frozenset[str]) -> None:
         unknown = frozenset(keys) - PROPRIO_KEYS - CAMERA_KEYS
         if unknown:  # as the real env does
-            raise ValueError(f"unknown observation keys {sorted(unknown)}; available: "
-                             f"{sorted(CAMERA_KEYS)}")
+            raise CoManiValueError(f"unknown observation keys {sorted(unknown)}; available: "
+                                   f"{sorted(CAMERA_KEYS)}")
         self.camera = self.camera or "rgb" in keys
 
     def reset(self, task: Task, init_index: int) -> dict[str, Any]:

@@ -50,6 +50,7 @@ from comani.episode_records import RECORD_SCHEMA as RECORD_SCHEMA
 from comani.episode_records import DiskFullError as DiskFullError
 from comani.episode_records import EpisodeWriter as EpisodeWriter
 from comani.episode_records import RecordsCorruptError as RecordsCorruptError
+from comani.errors import CoManiFileNotFoundError
 from comani.run_dir import LOCK_FILE as LOCK_FILE
 from comani.run_dir import (
     RunDirConflictError,
@@ -132,6 +133,8 @@ class RunConfig:
     #: The ``--perception`` setting (comani.sim.perception_spec); records from before it were
     #: perceived by perception v1 (shoulder camera, per-step sampling with replacement).
     perception: str = identity_field(DEFAULT_SPEC, legacy="oracle (perception v1)")
+    #: The policy's declared ``point_mode`` (comani.protocol): "track" keeps entity points.
+    point_mode: str = identity_field("sample")
     policy_kwargs: dict[str, Any] = field(default_factory=dict, metadata=identity_metadata({}))
     #: The goal predicates and action checkers that judged the episodes; records written before
     #: it was recorded were judged by version 1.
@@ -153,6 +156,8 @@ class RunConfig:
         out = asdict(self)
         out["tasks"] = list(self.tasks)
         out["task_code_ids"] = list(self.task_code_ids)
+        if self.point_mode == "sample":  # written only where it changes what was run
+            del out["point_mode"]
         return out
 
 
@@ -195,7 +200,9 @@ def sha256_of(path: str | os.PathLike[str] | None) -> str | None:
         return None
     root = Path(path)
     if not root.exists():
-        raise FileNotFoundError(f"checkpoint {str(root)!r} does not exist; check --checkpoint")
+        raise CoManiFileNotFoundError(
+            f"checkpoint {str(root)!r} does not exist; check --checkpoint"
+        )
     digest = hashlib.sha256()
     files = [root] if root.is_file() else sorted(p for p in root.rglob("*") if p.is_file())
     for file in files:
@@ -293,7 +300,9 @@ def compare_runs(run_a: str | os.PathLike[str], run_b: str | os.PathLike[str],
     runs = []
     for run in (Path(run_a), Path(run_b)):
         if not (run / EPISODES_FILE).is_file():
-            raise FileNotFoundError(f"{run} holds no {EPISODES_FILE}; give two run directories")
+            raise CoManiFileNotFoundError(
+                f"{run} holds no {EPISODES_FILE}; give two run directories"
+            )
         records = read_episodes(run / EPISODES_FILE)
         evaluated = Counter(EpisodeKey.of(r) for r in records if not is_error_record(r))
         problems.extend(f"{run}: {_describe(key)} is recorded more than once"

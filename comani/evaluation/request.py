@@ -22,6 +22,7 @@ from comani.evaluation.worker import (
     EvaluationError,
     WorkerConfig,
 )
+from comani.protocol import declared_point_mode
 from comani.sim.perception_spec import parse_perception
 from comani.tasks import Suite, Task, parse_task_list
 
@@ -124,7 +125,8 @@ class EvaluationRequest:
         if not chosen:
             raise EvaluationError(f"--tasks {self.tasks!r} selects no {suite.title} task")
         trials = default_trials(suite) if self.trials is None else self.trials
-        resolve(self.policy, POLICIES, "policy")  # unknown names fail here, listing the valid
+        # unknown names fail here, listing the valid; the factory declares the point mode
+        point_mode = declared_point_mode(resolve(self.policy, POLICIES, "policy"))
         checkpoint = self.checkpoint
         if checkpoint is None:  # record the weights the policy will load on its own
             checkpoint = default_checkpoint(self.policy, self.variant, suite=suite.value,
@@ -140,7 +142,8 @@ class EvaluationRequest:
             trials=trials, switch=self.switch, seed=self.seed, checkpoint=stored,
             checkpoint_sha256=sha, variant=self.variant, record=self.record,
             max_steps=self.max_steps, image_size=self.image_size,
-            policy_kwargs=dict(self.policy_kwargs), perception=self.perception_name)
+            policy_kwargs=dict(self.policy_kwargs), perception=self.perception_name,
+            point_mode=point_mode)
         return config, chosen, checkpoint
 
     def worker_config(self, config: RunConfig, checkpoint: str | None, out: Path
@@ -153,4 +156,5 @@ class EvaluationRequest:
             max_steps=self.max_steps, seed=self.seed, image_size=self.image_size,
             env_factory=self.env_factory or DEFAULT_ENV_FACTORY,
             episode_fn=self.episode_fn or DEFAULT_EPISODE_FN,
-            policy_timeout_s=self.policy_timeout, perception=config.perception)
+            policy_timeout_s=self.policy_timeout, perception=config.perception,
+            point_mode=config.point_mode)

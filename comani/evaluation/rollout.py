@@ -29,6 +29,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from comani.checkers import THRESHOLDS, CompletionSummary, CompletionTracker, EpisodeVerdict, judge
+from comani.errors import CoManiValueError
 from comani.evaluation.errors import InfrastructureError
 from comani.experts.motion import release_and_lift
 from comani.protocol import PROPRIO_KEYS, Policy, PolicyOutputError, validate_output
@@ -271,7 +272,7 @@ def _run_subtask(episode: _Episode, policy: Policy, index: int, last: bool, swit
 def run_episode(env: Any, policy: Policy, task: Task, init_index: int, *,
                 switch: Switch | str = Switch.ES, seed: int = 0, max_steps: int | None = None,
                 recorder: Recorder | None = None, execute_steps: int | None = None,
-                perception: str | None = None) -> EpisodeResult:
+                perception: str | None = None, point_mode: str | None = None) -> EpisodeResult:
     """Run ``policy`` on ``task`` from initial state ``init_index`` and judge it.
 
     ``max_steps`` caps the total steps (default :func:`step_budget`; a sequence's subtasks share
@@ -279,11 +280,14 @@ def run_episode(env: Any, policy: Policy, task: Task, init_index: int, *,
     asking again (default: the whole chunk). A policy with ``set_seed(seed)`` is seeded first.
     The recorder, if any, gets every step (step 0 is the reset) and is closed at the end.
     ``perception`` is a ``--perception`` spec (``comani.sim.perception_spec``) installed on the
-    env first; None keeps the env's own.
+    env first; None keeps the env's own. ``point_mode`` (the policy's declared
+    ``comani.protocol`` point mode, "sample" or "track") perceives the entity points that way;
+    with it the env's perception is replaced by one of that mode (``perception`` or the default
+    spec), as datasets for such a policy are perceived (``comani dataset add-obs --point-mode``).
     """
     switch = Switch(switch.lower() if isinstance(switch, str) else switch)
     if execute_steps is not None and execute_steps < 1:
-        raise ValueError(f"execute_steps must be >= 1 or None, got {execute_steps}")
+        raise CoManiValueError(f"execute_steps must be >= 1 or None, got {execute_steps}")
     started = time.perf_counter()
     if callable(getattr(policy, "set_seed", None)):
         policy.set_seed(seed)
@@ -293,11 +297,12 @@ def run_episode(env: Any, policy: Policy, task: Task, init_index: int, *,
     # unless a recorder logs every frame. Entity points are perceived at the calls only, with
     # or without a recorder: their tracks depend on the cadence, which datasets share.
     env.set_observation_keys(keys - TRACKED_POINT_KEYS if recorder is not None else PROPRIO_KEYS)
-    if perception is not None:
+    if perception is not None or point_mode is not None:
         from comani.sim.perception import perception_from_spec
         from comani.sim.perception_spec import parse_perception
 
-        env.set_perception(perception_from_spec(parse_perception(perception)))
+        env.set_perception(perception_from_spec(parse_perception(perception),
+                                                mode=point_mode or "sample"))
     total_budget = max_steps or step_budget(task)
     records: list[SubtaskRecord] = []
     switches: list[SwitchEvent] = []

@@ -17,6 +17,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from comani.errors import CoManiValueError
 from comani.evaluation.request import EvaluationRequest
 from comani.progress import ProgressFactory, resolve_progress
 from comani.sim.perception_spec import DEFAULT_SPEC, PerceptionSpec, parse_perception
@@ -56,7 +57,7 @@ def sweep_specs(settings: Sequence[str]) -> list[PerceptionSpec]:
     specs = list(dict.fromkeys(parse_perception(s) for s in settings))
     if not specs:
         example = ";".join(DEFAULT_SWEEP)
-        raise ValueError(f"--settings names no setting; e.g. --settings '{example}'")
+        raise CoManiValueError(f"--settings names no setting; e.g. --settings '{example}'")
     clean = [s for s in specs if s.is_default] or [parse_perception(DEFAULT_SPEC)]
     return clean + [s for s in specs if not s.is_default]
 

@@ -25,7 +25,7 @@ from comani.errors import CoManiError
 from comani.evaluation.errors import InfrastructureError, PolicyTimeoutError
 from comani.evaluation.records import ERROR_STATUS, REPLAYS_DIR, DiskFullError
 from comani.importing import load_target
-from comani.protocol import PROPRIO_KEYS, Policy
+from comani.protocol import PROPRIO_KEYS, Policy, declared_point_mode
 from comani.tasks import CodeId, Suite, Task, get_task
 
 DEFAULT_ENV_FACTORY = "comani.sim:make_env"
@@ -80,6 +80,9 @@ class WorkerConfig:
     #: ``--perception`` spec; the default leaves the env's own perception (and the episode
     #: function's signature) alone.
     perception: str = "oracle"
+    #: The policy's ``point_mode`` (its factory's declaration, in the run's identity); only
+    #: "track" is passed to the episode function, so fakes without the argument keep working.
+    point_mode: str = "sample"
 
 
 class EpisodeWorker:
@@ -113,6 +116,11 @@ class EpisodeWorker:
             raise EvaluationError(
                 f"policy {config.policy!r} built a {type(policy).__name__}, which is not a "
                 "policy: it needs observation_keys, reset(instruction, graph) and infer(obs)")
+        built_mode = declared_point_mode(policy)
+        if built_mode != config.point_mode:
+            raise EvaluationError(f"policy {config.policy!r} declares point_mode {built_mode!r} "
+                                  f"but its factory {config.point_mode!r}; declare the same "
+                                  "on both (comani.protocol)")
         self._policy = _GuardedPolicy(policy, config.policy_timeout_s)
         self._player = (_Observing(self._policy, REPLAY_KEYS) if config.record != "none"
                         else self._policy)
@@ -153,7 +161,9 @@ class EpisodeWorker:
                 seed=spec.seed, max_steps=self.config.max_steps,
                 recorder=replay.recorder if replay else None,
                 **({} if self.config.perception == "oracle"
-                   else {"perception": self.config.perception}))
+                   else {"perception": self.config.perception}),
+                **({} if self.config.point_mode == "sample"
+                   else {"point_mode": self.config.point_mode}))
             result = result.to_dict() if hasattr(result, "to_dict") else dict(result)
         except Exception as exc:
             if self._policy.is_fault(exc):  # the policy's own: a failed episode, a result

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from comani.errors import CoManiValueError
 from comani.experts.grasps import ENTITY_BOXES
 from comani.experts.scripted import ScriptedExpert, Segment
 
@@ -14,9 +15,11 @@ def make_policy(checkpoint: str | None = None, variant: str | None = None,
     """The policy-registry factory. The expert has no checkpoint or variants; ``chunk_size`` is
     the only option."""
     if checkpoint is not None:
-        raise ValueError("the scripted expert takes no checkpoint (it reads privileged state)")
+        raise CoManiValueError(
+            "the scripted expert takes no checkpoint (it reads privileged state)"
+        )
     if variant not in (None, "default"):
-        raise ValueError(f"the scripted expert has no variant {variant!r}")
+        raise CoManiValueError(f"the scripted expert has no variant {variant!r}")
     return ScriptedExpert(**kwargs)
 
 

@@ -25,6 +25,7 @@ from comani.episode_records import (
     is_error_record,
     read_record_lines,
 )
+from comani.errors import CoManiFileNotFoundError, CoManiValueError
 from comani.metrics.rates import classify_switches, ordered_prefix_length
 from comani.tasks import CodeId, PaperIndex, Suite, Task, get_task
 
@@ -133,7 +134,7 @@ def _read_run_file(path: str | Path) -> tuple[list[dict[str, Any]], list[dict[st
     """Rows of the evaluated episodes, and of the error records no later result replaced."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"no episode records at {path} (expected {EPISODES_FILE})")
+        raise CoManiFileNotFoundError(f"no episode records at {path} (expected {EPISODES_FILE})")
     rows: list[dict[str, Any]] = []
     errors: dict[tuple[Any, ...], dict[str, Any]] = {}
     for number, raw in read_record_lines(path, on_cut_off=_warn_cut_off):
@@ -227,7 +228,7 @@ def load_runs(paths: Iterable[str | Path]) -> pd.DataFrame:
     """Episodes of several runs, with a unique ``run`` label per (directory, label)."""
     frames = [load_run(p) for p in paths]
     if not frames:
-        raise ValueError("give at least one run directory or episodes.jsonl file")
+        raise CoManiValueError("give at least one run directory or episodes.jsonl file")
     episodes = pd.concat(frames, ignore_index=True)
     owners = episodes.groupby("run")["run_dir"].nunique()
     clashing = set(owners[owners > 1].index)

@@ -15,6 +15,7 @@ from typing import Any
 
 import pandas as pd
 
+from comani.errors import CoManiValueError
 from comani.tasks import Split, Suite, Task, suite_tasks
 
 #: Per-task metric columns of :func:`task_metrics`, in display order.
@@ -162,7 +163,9 @@ def aggregate_means(task_table: pd.DataFrame, metric: str) -> pd.DataFrame:
     fewer tasks than ``expected`` is partial; tables mark it.
     """
     if metric not in TASK_METRICS:
-        raise ValueError(f"unknown metric {metric!r}; choose one of: {', '.join(TASK_METRICS)}")
+        raise CoManiValueError(
+            f"unknown metric {metric!r}; choose one of: {', '.join(TASK_METRICS)}"
+        )
     rows = []
     for (run, suite_name), table in task_table.groupby(["run", "suite"], sort=False):
         for name, tasks in aggregate_groups(Suite(suite_name)).items():

@@ -12,6 +12,8 @@ from importlib import resources
 
 import pandas as pd
 
+from comani.errors import CoManiFileNotFoundError
+
 
 def load_reference(table: str | None = None) -> pd.DataFrame:
     """The paper's Tables II-V as tidy rows (values in percent, exactly as printed).
@@ -30,8 +32,8 @@ def _reference_frame() -> pd.DataFrame:
     files = sorted((f for f in folder.iterdir() if f.name.startswith("table")
                     and f.name.endswith(".csv")), key=lambda f: f.name)
     if not files:
-        raise FileNotFoundError(f"no reference tables in {folder}; this CoMani installation "
-                                "lacks its package data, reinstall it")
+        raise CoManiFileNotFoundError(f"no reference tables in {folder}; this CoMani installation "
+                                      "lacks its package data, reinstall it")
     frames = []
     for file in files:
         with file.open("r", encoding="utf-8") as handle:

@@ -9,6 +9,7 @@ from statistics import NormalDist
 
 import pandas as pd
 
+from comani.errors import CoManiValueError
 from comani.metrics.rates import aggregate_groups, sr_3_final_goals, sr_k_ordered_prefix
 from comani.tasks import Suite
 
@@ -40,7 +41,7 @@ def pooled_rates(episodes: pd.DataFrame, metric: str = "sr") -> pd.DataFrame:
              "sr_3_ordered_prefix": sr_k_ordered_prefix(episodes, 3),
              "sr_3_final_goals": sr_3_final_goals(episodes)}
     if metric not in flags:
-        raise ValueError(f"a Wilson interval needs a binary metric: {', '.join(flags)}")
+        raise CoManiValueError(f"a Wilson interval needs a binary metric: {', '.join(flags)}")
     hit = flags[metric].astype(bool)
     rows = []
     for (run, suite_name), part in episodes.groupby(["run", "suite"], sort=False):
@@ -108,12 +109,12 @@ def paired_comparison(a: pd.DataFrame, b: pd.DataFrame, metric: str = "sr") -> P
     column = {"sr": "success", "acsr": "acsr", "sr_3_final_goals": "final_goals"}.get(metric)
     prefix_k = {"sr_2_ordered_prefix": 2, "sr_3_ordered_prefix": 3}.get(metric)
     if column is None and prefix_k is None:
-        raise ValueError(f"cannot pair on {metric!r}; use a binary metric such as sr or acsr")
+        raise CoManiValueError(f"cannot pair on {metric!r}; use a binary metric such as sr or acsr")
     names = []
     for frame in (a, b):
         runs = frame["run"].unique()
         if len(runs) != 1:
-            raise ValueError(f"paired_comparison takes one run per side, got {list(runs)}")
+            raise CoManiValueError(f"paired_comparison takes one run per side, got {list(runs)}")
         names.append(str(runs[0]))
     key = ["suite", "code_id", "init_index"]
 
@@ -125,7 +126,7 @@ def paired_comparison(a: pd.DataFrame, b: pd.DataFrame, metric: str = "sr") -> P
                               indicator=True)
     paired = merged[merged["_merge"] == "both"]
     if paired.empty:
-        raise ValueError(
+        raise CoManiValueError(
             f"{names[0]!r} and {names[1]!r} share no (suite, code_id, init_index) episode; "
             "compare runs evaluated on the same suite and initial states"
         )

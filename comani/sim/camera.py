@@ -19,6 +19,7 @@ from typing import Protocol
 import mujoco
 import numpy as np
 
+from comani.errors import CoManiValueError
 from comani.sim.perception_spec import CAMERA_ALIASES
 from comani.sim.robosuite_model import DEFAULT_CAMERA, MAX_RENDER_SIZE
 
@@ -162,8 +163,8 @@ class Cameras:
         if cam < 0:
             names = sorted({*CAMERA_ALIASES, *(mujoco.mj_id2name(
                 model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(model.ncam))})
-            raise ValueError(f"camera {camera!r} is not in the model; choose one of "
-                             f"{', '.join(names)}")
+            raise CoManiValueError(f"camera {camera!r} is not in the model; choose one of "
+                                   f"{', '.join(names)}")
         fovy = np.deg2rad(model.cam_fovy[cam])
         focal = 0.5 * height / np.tan(0.5 * fovy)
         intrinsics = np.array([[focal, 0.0, width / 2], [0.0, focal, height / 2],
@@ -177,7 +178,7 @@ class Cameras:
         """The cached offscreen renderer for this image size."""
         size = (int(height or self.image_size), int(width or self.image_size))
         if max(size) > MAX_RENDER_SIZE or min(size) < 1:
-            raise ValueError(
+            raise CoManiValueError(
                 f"image size {size[1]}x{size[0]} is outside 1..{MAX_RENDER_SIZE} pixels (the "
                 "offscreen buffer is sized in comani.sim.robosuite_model.MAX_RENDER_SIZE)"
             )

@@ -25,6 +25,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from comani.errors import CoManiValueError
 from comani.protocol import ACTION_DIM, PROPRIO_KEYS
 from comani.sim.camera import Cameras
 from comani.sim.controller import OperationalSpaceController
@@ -157,7 +158,7 @@ class CoManiEnv:
         keys = frozenset(keys) - PROPRIO_KEYS
         unknown = keys - CAMERA_KEYS
         if unknown:
-            raise ValueError(
+            raise CoManiValueError(
                 f"unknown observation keys {sorted(unknown)}; available: {sorted(CAMERA_KEYS)}"
             )
         self._observation_keys = keys
@@ -172,7 +173,7 @@ class CoManiEnv:
     def reset(self, task: Task, init_index: int) -> dict[str, Any]:
         """Start ``task`` from matched initial state ``init_index`` (same scene for every task)."""
         if task.suite is not self.suite:
-            raise ValueError(
+            raise CoManiValueError(
                 f"{task.label} belongs to {task.suite.title}, but this env holds "
                 f"{self.suite.title}'s scenes; make_env({task.suite.value!r}) for it"
             )
@@ -206,7 +207,7 @@ class CoManiEnv:
         """One 20 Hz control step: ``obs, info`` with ``info["world"]`` the new WorldState."""
         action = np.asarray(action, dtype=float).reshape(-1)
         if action.shape != (ACTION_DIM,) or not np.all(np.isfinite(action)):
-            raise ValueError(f"action must be {ACTION_DIM} finite numbers, got {action!r}")
+            raise CoManiValueError(f"action must be {ACTION_DIM} finite numbers, got {action!r}")
         self.advance(self._controller_action(action))
         world = self.world_state()
         obs = self.observe(self._observation_keys, world=world)

@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from comani.errors import CoManiValueError
 from comani.sim.camera import CAMERA_ALIASES, RenderedFrame
 from comani.sim.model_index import OWNER_ID
 from comani.sim.perception import MIN_VISIBLE_PIXELS, POLICY_CALL_STRIDE, Perception
@@ -191,8 +192,8 @@ class ReportBuilder:
         self.views = tuple(dict.fromkeys(v for s in self.settings for v in s.split("+")))
         unknown = [v for v in self.views if CAMERA_ALIASES.get(v, v) not in _camera_names(env)]
         if unknown:
-            raise ValueError(f"--cameras: unknown camera {unknown[0]!r}; choose from "
-                             f"{', '.join(sorted(CAMERA_ALIASES))} or a model camera name")
+            raise CoManiValueError(f"--cameras: unknown camera {unknown[0]!r}; choose from "
+                                   f"{', '.join(sorted(CAMERA_ALIASES))} or a model camera name")
         self.report = PerceptionReport(suite, self.settings)
         self.perceptions = {s: Perception(views=tuple(s.split("+")), sampling=sampling)
                             for s in self.settings}

@@ -192,7 +192,7 @@ def get_task(suite: Suite | str, ref: PaperIndex | CodeId) -> Task:
             "use parse_task_ref() for user input"
         )
     if ref.suite is not suite:
-        raise ValueError(f"{ref} belongs to suite {ref.suite.value}, not {suite.value}")
+        raise CoManiValueError(f"{ref} belongs to suite {ref.suite.value}, not {suite.value}")
     field = "paper_index" if isinstance(ref, PaperIndex) else "code_id"
     for task in suite_tasks(suite):
         if getattr(task, field) == ref:

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from comani.errors import CoManiValueError
 from comani.protocol import ACTION_DIM
 from comani.sim.rotations import matrix_to_rotvec
 from comani.tasks.registry import Subtask
@@ -340,8 +341,8 @@ def train_baseline(policy: str, model_cls: type[BaselineModel], presets: Mapping
     from policies.common.training import TrainConfig, load_checkpoint, train_loop
 
     if variant:
-        raise ValueError(f"{policy} has no variants (got {variant!r}); ablation variants are "
-                         "GraphPoint's")
+        raise CoManiValueError(f"{policy} has no variants (got {variant!r}); ablation variants are "
+                               "GraphPoint's")
     deadline = time.monotonic() + time_limit_s if time_limit_s else None
     cfg = pick_config(presets, config, **({"steps": steps} if steps is not None else {}))
     paths = [data] if isinstance(data, str | Path) else list(data)
@@ -396,10 +397,10 @@ def load_baseline(policy: str, model_cls: type[BaselineModel], presets: Mapping[
     set_inference_threads(threads)
 
     if variant:
-        raise ValueError(f"{policy} has no variants (got {variant!r})")
+        raise CoManiValueError(f"{policy} has no variants (got {variant!r})")
     if unknown:
-        raise ValueError(f"{policy} does not take {sorted(unknown)}; its options are config "
-                         "(tiny/small/paper, untrained models only), device and threads")
+        raise CoManiValueError(f"{policy} does not take {sorted(unknown)}; its options are config "
+                               "(tiny/small/paper, untrained models only), device and threads")
     if checkpoint is None:
         warnings.warn(f"{policy}: no checkpoint given, using an UNTRAINED model (wiring checks "
                       "only); pass checkpoint=PATH for real results", stacklevel=3)

@@ -7,6 +7,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from typing import Any
 
+from comani.errors import CoManiValueError
 from policies.common.config import (  # noqa: F401  (re-exported: older imports)
     ConfigT,
     PolicyConfig,
@@ -40,8 +41,8 @@ class BaselineConfig(PolicyConfig):
 
     def __post_init__(self) -> None:
         if self.action_space not in ACTION_SPACES:
-            raise ValueError(f"unknown action_space {self.action_space!r}; choose one of: "
-                             f"{', '.join(ACTION_SPACES)}")
+            raise CoManiValueError(f"unknown action_space {self.action_space!r}; choose one of: "
+                                   f"{', '.join(ACTION_SPACES)}")
 
     def model_dict(self) -> dict[str, Any]:
         """What defines the network (checkpoints are checked against it); optimisation fields

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from comani.errors import CoManiValueError
 from comani.importing import load_target
 from policies.baselines.configuration import pick_config
 
@@ -92,6 +93,6 @@ BASELINE_PACKAGES: dict[str, str] = {
 def get_spec(name: str) -> BaselineSpec:
     """The declaration of baseline ``name``."""
     if name not in BASELINE_PACKAGES:
-        raise ValueError(f"unknown baseline {name!r}; choose one of: "
-                         f"{', '.join(BASELINE_PACKAGES)}")
+        raise CoManiValueError(f"unknown baseline {name!r}; choose one of: "
+                               f"{', '.join(BASELINE_PACKAGES)}")
     return load_target(f"{BASELINE_PACKAGES[name]}:SPEC")

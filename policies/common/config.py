@@ -14,6 +14,8 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, TypeVar
 
+from comani.errors import CoManiValueError
+
 #: Field names written by earlier code -> today's. GraphPoint called the observed frame count
 #: ``n_obs`` until its config and the baselines' became one family.
 LEGACY_FIELD_NAMES: dict[str, str] = {"n_obs": "n_obs_steps"}
@@ -59,8 +61,8 @@ class PolicyConfig:
         known = {f.name for f in fields(cls)}
         unknown = set(data) - known
         if unknown:
-            raise ValueError(f"unknown {cls.label()} config fields {sorted(unknown)}: the "
-                             f"checkpoint comes from other code; known: {sorted(known)}")
+            raise CoManiValueError(f"unknown {cls.label()} config fields {sorted(unknown)}: the "
+                                   f"checkpoint comes from other code; known: {sorted(known)}")
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
 
 
@@ -78,6 +80,6 @@ def pick_config(presets: Mapping[str, ConfigT], name: str | ConfigT,
         preset = presets[name]
     except KeyError:
         label = type(next(iter(presets.values()))).label() if presets else "policy"
-        raise ValueError(f"unknown {label} config {name!r}; choose one of: "
-                         f"{', '.join(presets)}") from None
+        raise CoManiValueError(f"unknown {label} config {name!r}; choose one of: "
+                               f"{', '.join(presets)}") from None
     return replace(preset, **overrides)

@@ -16,6 +16,8 @@ from collections.abc import Callable
 import torch
 from torch import nn
 
+from comani.errors import CoManiValueError
+
 
 def squared_cosine_betas(num_steps: int, max_beta: float = 0.999) -> torch.Tensor:
     """The "squaredcos_cap_v2" schedule (Nichol & Dhariwal): gentle noise at small t."""
@@ -38,8 +40,8 @@ class NoiseScheduler:
     def __init__(self, num_train_steps: int = 100, num_inference_steps: int = 10,
                  clip_sample: float | None = 1.0) -> None:
         if not 1 <= num_inference_steps <= num_train_steps:
-            raise ValueError(f"num_inference_steps must be in [1, {num_train_steps}], "
-                             f"got {num_inference_steps}")
+            raise CoManiValueError(f"num_inference_steps must be in [1, {num_train_steps}], "
+                                   f"got {num_inference_steps}")
         self.num_train_steps = num_train_steps
         self.num_inference_steps = num_inference_steps
         self.clip_sample = clip_sample

@@ -15,6 +15,8 @@ from typing import Protocol
 
 import numpy as np
 
+from comani.errors import CoManiValueError
+
 EMBED_DIM = 384
 
 
@@ -75,7 +77,7 @@ def get_text_encoder(name: str = "minilm") -> TextEncoder:
         return FakeEncoder()
     if name == "minilm":
         return MiniLMEncoder()
-    raise ValueError(f"unknown text encoder {name!r}; choose 'minilm' or 'fake'")
+    raise CoManiValueError(f"unknown text encoder {name!r}; choose 'minilm' or 'fake'")
 
 
 class EmbeddingCache:

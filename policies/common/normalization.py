@@ -22,6 +22,8 @@ from typing import Literal, TypeVar
 import numpy as np
 import torch
 
+from comani.errors import CoManiValueError
+
 Mode = Literal["meanstd", "minmax", "scale", "identity"]
 ArrayT = TypeVar("ArrayT", np.ndarray, torch.Tensor)
 
@@ -56,8 +58,10 @@ class FeatureStats:
             offset = flat.mean(0)
             spread = np.full(feature_shape, (flat - offset).std())
         else:
-            raise ValueError(f"unknown normalisation mode {mode!r}; use meanstd, minmax, scale "
-                             "or identity")
+            raise CoManiValueError(
+                f"unknown normalisation mode {mode!r}; use meanstd, minmax, scale "
+                "or identity"
+            )
         spread = np.maximum(spread, MIN_SPREAD)
         return cls(mode, offset.astype(np.float32), spread.astype(np.float32))
 

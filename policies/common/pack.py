@@ -31,6 +31,7 @@ import h5py
 import numpy as np
 
 from comani import __version__
+from comani.errors import CoManiValueError
 from policies.common.dataset import (
     PACK_ATTR,
     DatasetFormatError,
@@ -70,16 +71,16 @@ def write_pack(sources: Sequence[str | Path], out: str | Path, *, split: str | N
     :class:`WindowDataset` selection training uses; the pack's fingerprint equals the sources'.
     """
     if precision not in PRECISIONS:
-        raise ValueError(f"--precision {precision!r}; choose {' or '.join(PRECISIONS)}")
+        raise CoManiValueError(f"--precision {precision!r}; choose {' or '.join(PRECISIONS)}")
     out = Path(out)
     paths = [Path(p) for p in sources]
     if any(p.resolve() == out.resolve() for p in paths):
-        raise ValueError(f"--out {out} is one of the inputs; write the pack to a new file")
+        raise CoManiValueError(f"--out {out} is one of the inputs; write the pack to a new file")
     obs_keys = [k for k in keys if k != "progress"]
     dataset = WindowDataset(paths, obs_keys=obs_keys, future_keys=(), split=split,
                             include_ood=include_ood)
     if dataset.packs:
-        raise ValueError("the inputs include a pack; pack the original .hdf5 datasets")
+        raise CoManiValueError("the inputs include a pack; pack the original .hdf5 datasets")
     source_list = [{"path": str(p), "sha256": file_sha256(p)} for p in paths]
     source_index = {str(p): i for i, p in enumerate(paths)}
     language = _language_table(dataset, text_encoder)

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import os
 
+from comani.errors import CoManiValueError
+
 DEFAULT_INFERENCE_THREADS = 1
 THREADS_ENV = "COMANI_TORCH_THREADS"
 
@@ -24,10 +26,10 @@ def inference_threads(threads: int | None = None) -> int:
         try:
             threads = int(raw)
         except ValueError:
-            raise ValueError(f"{THREADS_ENV}={raw!r} is not an integer; set it to a thread "
-                             "count such as 1 or unset it") from None
+            raise CoManiValueError(f"{THREADS_ENV}={raw!r} is not an integer; set it to a thread "
+                                   "count such as 1 or unset it") from None
     if threads < 1:
-        raise ValueError(f"torch threads must be >= 1, got {threads}")
+        raise CoManiValueError(f"torch threads must be >= 1, got {threads}")
     return threads
 
 
@@ -64,14 +66,14 @@ def resolve_device(spec: str | None = None) -> str:
         return "cuda" if torch.cuda.is_available() else "cpu"
     kind, _, index = raw.partition(":")
     if kind != "cuda" or (index and not index.isdigit()):
-        raise ValueError(f"--device {raw!r} is not a device; choose {DEVICE_CHOICES}")
+        raise CoManiValueError(f"--device {raw!r} is not a device; choose {DEVICE_CHOICES}")
     if not torch.cuda.is_available():
         build = f"CUDA {torch.version.cuda}" if torch.version.cuda else "a CPU-only build"
-        raise ValueError(f"--device {raw} asked for, but torch {torch.__version__} ({build}) "
-                         "sees no CUDA GPU here; use --device cpu (or auto)")
+        raise CoManiValueError(f"--device {raw} asked for, but torch {torch.__version__} ({build}) "
+                               "sees no CUDA GPU here; use --device cpu (or auto)")
     if index and int(index) >= torch.cuda.device_count():
-        raise ValueError(f"--device {raw}: this machine has {torch.cuda.device_count()} CUDA "
-                         f"GPU(s) (cuda:0 .. cuda:{torch.cuda.device_count() - 1})")
+        raise CoManiValueError(f"--device {raw}: this machine has {torch.cuda.device_count()} CUDA "
+                               f"GPU(s) (cuda:0 .. cuda:{torch.cuda.device_count() - 1})")
     return raw
 
 
@@ -81,5 +83,5 @@ def resolve_precision(precision: str, device: str) -> str:
     if precision == "auto":
         return "bfloat16" if device.startswith("cuda") else "float32"
     if precision not in PRECISIONS:
-        raise ValueError(f"--precision {precision!r}; choose auto, {' or '.join(PRECISIONS)}")
+        raise CoManiValueError(f"--precision {precision!r}; choose auto, {' or '.join(PRECISIONS)}")
     return precision

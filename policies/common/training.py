@@ -39,7 +39,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from comani import __version__
-from comani.errors import CoManiError, CoManiFileNotFoundError
+from comani.errors import CoManiError, CoManiFileNotFoundError, CoManiValueError
 from comani.progress import progress_bar
 from comani.provenance import checkpoint_dir, latest_checkpoint  # the run layout evaluate reads
 from comani.run_dir import (
@@ -113,12 +113,16 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         if isinstance(self.steps, bool) or not isinstance(self.steps, int) or self.steps < 1:
-            raise ValueError(f"steps={self.steps!r}: train at least 1 step (--steps N, N >= 1)")
+            raise CoManiValueError(
+                f"steps={self.steps!r}: train at least 1 step (--steps N, N >= 1)"
+            )
         if self.batch_size < 1:
-            raise ValueError(f"batch_size={self.batch_size}: must be >= 1")
+            raise CoManiValueError(f"batch_size={self.batch_size}: must be >= 1")
         if self.time_limit_s is not None and self.time_limit_s <= 0:
-            raise ValueError(f"time limit {self.time_limit_s} s: give a positive duration such "
-                             "as 8m, 90s or 1h")
+            raise CoManiValueError(
+                f"time limit {self.time_limit_s} s: give a positive duration such "
+                "as 8m, 90s or 1h"
+            )
 
     def to_dict(self) -> dict[str, Any]:
         out = asdict(self)
@@ -268,8 +272,10 @@ def _batches(dataset: Dataset, cfg: TrainConfig, epoch_seed: int) -> Iterator[An
                             num_workers=cfg.num_workers, generator=generator,
                             persistent_workers=False)
         if len(loader) == 0:
-            raise ValueError(f"the dataset has {len(dataset)} samples, fewer than one batch of "
-                             f"{cfg.batch_size}; lower the batch size or add demos")
+            raise CoManiValueError(
+                f"the dataset has {len(dataset)} samples, fewer than one batch of "
+                f"{cfg.batch_size}; lower the batch size or add demos"
+            )
         yield from loader
         epoch += 1
 
@@ -516,8 +522,8 @@ def export_for_inference(src: str | Path, dst: str | Path, half: bool = True,
         too_big = [f"{p.name} ({p.stat().st_size} B)" for p in written
                    if p.stat().st_size > max_part_bytes]
         if too_big:
-            raise ValueError(f"exported files over {max_part_bytes} B: {', '.join(too_big)}; "
-                             "give a larger part size")
+            raise CoManiValueError(f"exported files over {max_part_bytes} B: {', '.join(too_big)}; "
+                                   "give a larger part size")
     return written
 
 
@@ -542,8 +548,8 @@ def _split_weights(weights: Mapping[str, torch.Tensor], max_bytes: int | None,
     for name, tensor in weights.items():
         size = tensor.numel() * tensor.element_size() + _TENSOR_OVERHEAD
         if size + _FILE_OVERHEAD > max_bytes:
-            raise ValueError(f"weight {name!r} alone is {size} B, over the part size "
-                             f"{max_bytes} B; give a larger part size")
+            raise CoManiValueError(f"weight {name!r} alone is {size} B, over the part size "
+                                   f"{max_bytes} B; give a larger part size")
         if used + size > max_bytes and groups[-1]:
             groups.append({})
             used = _FILE_OVERHEAD

@@ -12,6 +12,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from comani.errors import CoManiFileNotFoundError, CoManiValueError
 from policies.graphpoint.configuration_graphpoint import (
     CONFIGS,
     PRESETS,
@@ -96,25 +97,26 @@ def make_policy(checkpoint: str | Path | None = None, variant: str | None = None
 
     precisions = {"float32": torch.float32, "bfloat16": torch.bfloat16}
     if encoder_precision not in precisions:
-        raise ValueError(f"encoder_precision={encoder_precision!r}; choose one of "
+        raise CoManiValueError(f"encoder_precision={encoder_precision!r}; choose one of "
                          f"{', '.join(precisions)}")
 
     set_inference_threads(threads)
     if checkpoint is None:
         checkpoint = default_checkpoint(variant, config)
         if checkpoint is None and config is None:
-            raise ValueError(
+            raise CoManiValueError(
                 f"no checkpoint ships for variant {variant!r}; train one with `comani train "
                 f"--policy graphpoint --variant {variant} --data D` and pass --checkpoint")
         if checkpoint is not None and not checkpoint.exists():
-            raise FileNotFoundError(
+            raise CoManiFileNotFoundError(
                 f"the shipped GraphPoint checkpoint {checkpoint} is missing; rebuild it "
                 "(docs/graphpoint.md) or pass --checkpoint")
     if checkpoint is not None:
         model = load_model(checkpoint)
         if variant is not None and model.config.variant != variant:
-            raise ValueError(f"checkpoint {checkpoint} is variant {model.config.variant!r}, not "
-                             f"{variant!r}; pass the matching checkpoint or drop --variant")
+            raise CoManiValueError(
+                f"checkpoint {checkpoint} is variant {model.config.variant!r}, not {variant!r}; "
+                "pass the matching checkpoint or drop --variant")
     else:
         import warnings
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Literal
 
+from comani.errors import CoManiValueError
 from policies.common.config import PolicyConfig, pick_config
 
 Connectivity = Literal["chain", "full"]
@@ -68,17 +69,23 @@ class GraphPointConfig(PolicyConfig):
 
     def __post_init__(self) -> None:
         if self.d_model % self.n_heads:
-            raise ValueError(f"d_model {self.d_model} is not divisible by n_heads {self.n_heads}")
+            raise CoManiValueError(
+                f"d_model {self.d_model} is not divisible by n_heads {self.n_heads}"
+            )
         checks = {"connectivity": ("chain", "full"), "language": ("factored", "raw", "none"),
                   "coords": ("relative", "absolute"), "output": ("points", "delta")}
         for key, allowed in checks.items():
             if getattr(self, key) not in allowed:
-                raise ValueError(f"{key}={getattr(self, key)!r}; choose one of {allowed}")
+                raise CoManiValueError(f"{key}={getattr(self, key)!r}; choose one of {allowed}")
         if self.enc_layers < 2 or self.enc_layers % 2:
-            raise ValueError(f"enc_layers={self.enc_layers}: encoder layers alternate Local and "
-                             "Global blocks, so give an even number >= 2")
+            raise CoManiValueError(
+                f"enc_layers={self.enc_layers}: encoder layers alternate Local and "
+                "Global blocks, so give an even number >= 2"
+            )
         if not 1 <= self.n_points <= 32:
-            raise ValueError(f"n_points={self.n_points}: the dataset stores 32 points per entity")
+            raise CoManiValueError(
+                f"n_points={self.n_points}: the dataset stores 32 points per entity"
+            )
 
     @property
     def target_dim(self) -> int:
@@ -121,6 +128,6 @@ def get_config(name: str | GraphPointConfig = "small", variant: str | None = Non
         try:
             overrides = {**VARIANTS[variant], **overrides, "variant": variant}
         except KeyError:
-            raise ValueError(f"unknown GraphPoint variant {variant!r}; choose one of: "
-                             f"{', '.join(VARIANTS)}") from None
+            raise CoManiValueError(f"unknown GraphPoint variant {variant!r}; choose one of: "
+                                   f"{', '.join(VARIANTS)}") from None
     return pick_config(PRESETS, config, **overrides)

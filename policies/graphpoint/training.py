@@ -19,6 +19,7 @@ import numpy as np
 import torch
 from torch.utils.data import default_collate
 
+from comani.errors import CoManiValueError
 from comani.tasks import all_tasks
 from policies.common.dataset import WindowDataset
 from policies.common.language import EmbeddingCache, get_text_encoder
@@ -61,13 +62,15 @@ def build_language_cache(config: GraphPointConfig, extra_words: Sequence[str] = 
         vectors = {w: np.asarray(table[w], np.float32) for w in words}
         dims = {v.shape[-1] for v in vectors.values()}
         if dims != {config.lang_dim}:
-            raise ValueError(f"the pack's {config.text_encoder} embeddings are {sorted(dims)}-d "
-                             f"but the config expects lang_dim={config.lang_dim}")
+            raise CoManiValueError(
+                f"the pack's {config.text_encoder} embeddings are {sorted(dims)}-d "
+                f"but the config expects lang_dim={config.lang_dim}"
+            )
         return EmbeddingCache(vectors, config.text_encoder)
     encoder = get_text_encoder(config.text_encoder)
     if encoder.dim != config.lang_dim:
-        raise ValueError(f"text encoder {encoder.name} gives {encoder.dim}-d vectors but the "
-                         f"config expects lang_dim={config.lang_dim}")
+        raise CoManiValueError(f"text encoder {encoder.name} gives {encoder.dim}-d vectors but the "
+                               f"config expects lang_dim={config.lang_dim}")
     return EmbeddingCache.build(words, encoder)
 
 

@@ -17,9 +17,11 @@ With ``action_space="delta"`` the network is the same; only the pose recovery ch
 motion from the current keypoints' fit to each predicted fit is applied to the observed TCP pose
 (:meth:`PointPolicyModel.applied_to_tcp`).
 
-Point Policy tracks points found by segmentation; CoMani's oracle perception samples the points
-on each entity's mesh surface and keeps the same surface points for the whole episode, which
-stands in for the tracker's correspondences (see ``docs/baselines.md``).
+Point Policy tracks points found by segmentation; the policy declares ``point_mode = "track"``
+(see the package), so CoMani's oracle perception draws the points on each entity's visible
+surface once and keeps the same surface points for the whole episode, moved rigidly with it,
+which stands in for the tracker's correspondences; its training data is perceived the same way
+(``comani dataset add-obs --point-mode track``; see ``docs/baselines.md``).
 """
 
 from __future__ import annotations
