@@ -19,7 +19,7 @@ def test_each_suite_ships_a_small_model_trained_on_its_own_id_tasks_only(suite):
     policy = make_policy(path)
     assert policy.model.config.name == "small"
     assert not policy.model.training
-    trained = {(t["suite"], t["code_id"]) for t in checkpoint_provenance(path)["tasks"]}
+    trained = {(t["suite"], t["code_id"]) for t in checkpoint_provenance(path)["trained_tasks"]}
     assert trained == {(suite, t.code_id.value) for t in suite_tasks(suite, "id")}
 
 
