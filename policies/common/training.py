@@ -25,12 +25,13 @@ optimised, so a run may resume on another device; checkpoints always load onto t
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
 import sys
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -280,6 +281,22 @@ def _batches(dataset: Dataset, cfg: TrainConfig, epoch_seed: int) -> Iterator[An
         epoch += 1
 
 
+def _one_writer(loop: Callable[..., TrainResult]) -> Callable[..., TrainResult]:
+    """Run ``loop`` holding its run directory's lock (as :mod:`comani.run_dir` takes it): a
+    second training into the same ``out_dir`` would interleave its checkpoints with the first's."""
+
+    @functools.wraps(loop)
+    def locked(model: torch.nn.Module, dataset: Dataset, cfg: TrainConfig, out_dir: str | Path,
+               **options: Any) -> TrainResult:
+        out_dir = Path(out_dir)
+        checkpoint_dir(out_dir).mkdir(parents=True, exist_ok=True)
+        with run_lock(out_dir, tool="comani train", error=TrainingLockedError):
+            return loop(model, dataset, cfg, out_dir, **options)
+
+    return locked
+
+
+@_one_writer
 def train_loop(
     model: torch.nn.Module,
     dataset: Dataset,
@@ -312,29 +329,6 @@ def train_loop(
     One training per ``out_dir`` at a time (a ``LOCK`` as :mod:`comani.run_dir` takes it): a
     second one would interleave its checkpoints with the first's.
     """
-    out_dir = Path(out_dir)
-    checkpoint_dir(out_dir).mkdir(parents=True, exist_ok=True)
-    with run_lock(out_dir, tool="comani train", error=TrainingLockedError):
-        return _train_loop(model, dataset, cfg, out_dir, policy=policy, config=config,
-                           dataset_hash=dataset_hash, extra=extra, resume=resume,
-                           init_from=init_from, deadline=deadline)
-
-
-def _train_loop(
-    model: torch.nn.Module,
-    dataset: Dataset,
-    cfg: TrainConfig,
-    out_dir: str | Path,
-    *,
-    policy: str,
-    config: Mapping[str, Any],
-    dataset_hash: str,
-    extra: Mapping[str, Any] | None = None,
-    resume: bool = True,
-    init_from: Mapping[str, Any] | None = None,
-    deadline: float | None = None,
-) -> TrainResult:
-    """:func:`train_loop` once its run directory is locked."""
     out_dir = Path(out_dir)
     if deadline is None and cfg.time_limit_s:
         deadline = time.monotonic() + cfg.time_limit_s
