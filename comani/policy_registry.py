@@ -126,7 +126,8 @@ def _load(target: str) -> Callable[..., Any]:
 def default_checkpoint(spec: str, variant: str | None = None, **kwargs: Any) -> str | None:
     """The checkpoint policy ``spec`` loads when built with ``variant`` and factory ``kwargs``
     (passed through to the policy's own ``default_checkpoint``) but no checkpoint (None: it
-    needs no weights, or says nothing about them)."""
+    needs no weights, or says nothing about them). The evaluator passes ``suite=`` (mod, act,
+    seq) so that a method can ship one model per suite; a plugin's function takes ``**kwargs``."""
     target = _lookup(spec, DEFAULT_CHECKPOINTS)
     found = _load(target)(variant=variant, **kwargs) if target else None
     return None if found is None else str(found)
