@@ -13,8 +13,10 @@ from typing import Any
 from comani.progress import ProgressBar, ProgressFactory
 
 
-def evaluate_columns() -> tuple[Any, ...]:
-    """Episodes, episodes/min, ETA and the running success rate."""
+def _columns(description: str, *fields: str, eta: str = "ETA",
+             after: tuple[str, ...] = ()) -> tuple[Any, ...]:
+    """The layout every command shares: description, bar, done/total, the command's own
+    ``fields`` (rich format strings), elapsed time, ETA, then ``after``."""
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
@@ -23,40 +25,27 @@ def evaluate_columns() -> tuple[Any, ...]:
         TimeRemainingColumn,
     )
 
-    return (TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-            TextColumn("{task.fields[rate]}"), TimeElapsedColumn(), TextColumn("ETA"),
-            TimeRemainingColumn(), TextColumn("SR {task.fields[sr]}"))
+    return (TextColumn(description), BarColumn(), MofNCompleteColumn(),
+            *(TextColumn(f) for f in fields), TimeElapsedColumn(), TextColumn(eta),
+            TimeRemainingColumn(), *(TextColumn(f) for f in after))
+
+
+def evaluate_columns() -> tuple[Any, ...]:
+    """Episodes, episodes/min, ETA and the running success rate."""
+    return _columns("[bold]{task.description}", "{task.fields[rate]}",
+                    after=("SR {task.fields[sr]}",))
 
 
 def generate_columns() -> tuple[Any, ...]:
     """Demos per task, the generation success rate and the attempts so far."""
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
-
-    return (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-            TextColumn("gen. success {task.fields[rate]:>4}"),
-            TextColumn("({task.fields[tries]} tries)"),
-            TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn())
+    return _columns("{task.description}", "gen. success {task.fields[rate]:>4}",
+                    "({task.fields[tries]} tries)")
 
 
 def train_columns() -> tuple[Any, ...]:
     """Steps, the last logged loss and the step rate."""
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
-
-    return (TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-            TextColumn("loss {task.fields[loss]}"), TextColumn("{task.fields[rate]}"),
-            TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn())
+    return _columns("[bold]{task.description}", "loss {task.fields[loss]}",
+                    "{task.fields[rate]}", eta="eta")
 
 
 def rich_progress(columns: Callable[[], tuple[Any, ...]], console: Any | None = None

@@ -91,18 +91,22 @@ class EpisodeKey:
                    str(record["switch"]))
 
 
-def identity_field(default: Any, legacy: Any = MISSING) -> Any:
+def identity_field(default: Any, legacy: Any = MISSING, *, write_default: bool = True) -> Any:
     """A :class:`RunConfig` field that is part of the run's identity.
 
     ``legacy`` is the value to assume for records written before the field existed (default:
     ``default``, i.e. the field was added with the behaviour runs had before it).
+    ``write_default=False`` leaves the field out of run.json and records while it has its
+    default, so runs that do not use it stay byte-identical to those written before it existed.
     """
-    return field(default=default, metadata=identity_metadata(default, legacy))
+    return field(default=default, metadata=identity_metadata(default, legacy, write_default))
 
 
-def identity_metadata(default: Any, legacy: Any = MISSING) -> dict[str, Any]:
+def identity_metadata(default: Any, legacy: Any = MISSING,
+                      write_default: bool = True) -> dict[str, Any]:
     """Field metadata marking identity (for fields that need a ``default_factory``)."""
-    return {"identity": True, "legacy": default if legacy is MISSING else legacy}
+    return {"identity": True, "legacy": default if legacy is MISSING else legacy,
+            "write_default": write_default}
 
 
 @dataclass(frozen=True)
@@ -134,7 +138,7 @@ class RunConfig:
     #: perceived by perception v1 (shoulder camera, per-step sampling with replacement).
     perception: str = identity_field(DEFAULT_SPEC, legacy="oracle (perception v1)")
     #: The policy's declared ``point_mode`` (comani.protocol): "track" keeps entity points.
-    point_mode: str = identity_field("sample")
+    point_mode: str = identity_field("sample", write_default=False)
     policy_kwargs: dict[str, Any] = field(default_factory=dict, metadata=identity_metadata({}))
     #: The goal predicates and action checkers that judged the episodes; records written before
     #: it was recorded were judged by version 1.
@@ -156,8 +160,9 @@ class RunConfig:
         out = asdict(self)
         out["tasks"] = list(self.tasks)
         out["task_code_ids"] = list(self.task_code_ids)
-        if self.point_mode == "sample":  # written only where it changes what was run
-            del out["point_mode"]
+        for f in fields(self):  # fields written only where they change what was run
+            if not f.metadata.get("write_default", True) and out[f.name] == f.default:
+                del out[f.name]
         return out
 
 

@@ -72,8 +72,7 @@ def default_checkpoint(variant: str | None = None, config: str | None = None,
     (untrained) or a ``variant`` is asked for."""
     if variant is not None or config is not None:
         return None
-    return SHIPPED_CHECKPOINTS.get(str(suite).lower(), SHIPPED_CHECKPOINT) if suite else \
-        SHIPPED_CHECKPOINT
+    return SHIPPED_CHECKPOINTS.get(str(suite or "mod").lower(), SHIPPED_CHECKPOINT)
 
 
 def make_policy(checkpoint: str | Path | None = None, variant: str | None = None,
