@@ -381,6 +381,12 @@ def pack_cmd(
     include_ood: Annotated[
         bool, typer.Option("--include-ood", help="Also pack OOD-task demos.")
     ] = False,
+    exclude_ood_anywhere: Annotated[
+        bool,
+        typer.Option("--exclude-ood-anywhere",
+                     help="Leave out ID demos whose composition is OOD in another suite "
+                          "(Mod ID 7 = Act OOD 7, Act ID 1 = Mod OOD 13)."),
+    ] = False,
     precision: Annotated[
         str,
         typer.Option(
@@ -401,7 +407,8 @@ def pack_cmd(
 
     try:
         report = write_pack(paths, out, split=None if split == "all" else split,
-                            include_ood=include_ood, precision=precision,
+                            include_ood=include_ood,
+                            exclude_ood_anywhere=exclude_ood_anywhere, precision=precision,
                             text_encoder=text_encoder)
     except DatasetFormatError as exc:
         _fail(str(exc))

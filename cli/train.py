@@ -117,6 +117,14 @@ def train(
             "the training process; a GPU needs a few to stay busy).",
         ),
     ] = 0,
+    exclude_ood_anywhere: Annotated[
+        bool,
+        typer.Option(
+            "--exclude-ood-anywhere",
+            help="Leave out ID demos whose composition is OOD in another suite (Mod ID 7 = "
+            "Act OOD 7, Act ID 1 = Mod OOD 13), so the model can be reported on every suite.",
+        ),
+    ] = False,
 ) -> None:
     """Train a policy; checkpoints carry their config and the dataset hash, and training resumes."""
     from comani.policy_registry import get_trainer
@@ -136,9 +144,14 @@ def train(
         from policies.common.training import load_checkpoint
 
         load_checkpoint(init_from)
-    for warning in training_leakage_warnings(data):
-        typer.echo(f"warning: {warning}", err=True)
+    for line in training_leakage_warnings(data):
+        typer.echo(f"leaving out {line}" if exclude_ood_anywhere else
+                   f"warning: the data trains {line}: evaluating this checkpoint on that OOD "
+                   "composition will be refused (or marked, with --allow-leakage); "
+                   "--exclude-ood-anywhere leaves it out", err=True)
     options: dict[str, object] = {"init_from": init_from} if init_from is not None else {}
+    if exclude_ood_anywhere:  # only then: plug-in trainers need not know the option
+        options["exclude_ood_anywhere"] = True
     if workers:
         options["num_workers"] = workers
     if limit_s is not None:

@@ -97,12 +97,11 @@ def test_train_warns_about_tasks_that_are_ood_elsewhere(tmp_path: Path) -> None:
     act = write_synthetic_dataset(tmp_path / "act.hdf5", parse_task_list("0,1,8", Suite.ACT),
                                   demos_per_task=1, length=4)
     (warning,) = training_leakage_warnings([act])  # OOD Act 8 is skipped, as the loader does
-    assert warning.startswith("the data trains Act ID 1 = Mod OOD 13, Seq OOD 5 step 2 "
-                              "(put/right bowl → stove)")
+    assert warning == "Act ID 1 = Mod OOD 13, Seq OOD 5 step 2 (put/right bowl → stove)"
     mod = write_synthetic_dataset(tmp_path / "mod.hdf5", suite_tasks("mod", "id"),
                                   demos_per_task=1, length=4)
-    assert [w.split(":")[0] for w in training_leakage_warnings([mod])] == [
-        "the data trains Mod ID 7 = Act OOD 7 (put/right cream cheese → stove)"]
+    assert training_leakage_warnings([mod]) == [
+        "Mod ID 7 = Act OOD 7 (put/right cream cheese → stove)"]
     assert ood_elsewhere(registry_provenance([("act", "id")], "x"))[0].startswith("Act ID 1")
 
 
@@ -269,3 +268,27 @@ def test_comani_train_warns_and_its_checkpoint_carries_provenance(
     assert "warning: the data trains Act ID 1 = Mod OOD 13, Seq OOD 5 step 2" in err
     with pytest.raises(LeakageError, match="Act ID 1 = Mod OOD 13"):
         guard("graphpoint", tmp_path / "run", suite_tasks("mod", "ood"))
+
+
+def test_exclude_ood_anywhere_trains_a_model_every_suite_can_evaluate(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The paper's per-suite models each train on a composition another suite holds out;
+    ``--exclude-ood-anywhere`` leaves exactly those demos out, and the guard then passes."""
+    from cli.main import main
+    from policies.common.dataset import WindowDataset
+
+    data = write_synthetic_dataset(tmp_path / "act.hdf5", parse_task_list("0,1,3", Suite.ACT),
+                                   demos_per_task=2, length=12)
+    kept = WindowDataset(data, obs_keys=(), split=None, exclude_ood_anywhere=True)
+    assert sorted({d.paper_index for d in kept.demos}) == [0, 3]
+    assert {d.paper_index for d in kept.excluded} == {1} and len(kept.excluded) == 2
+    assert len(WindowDataset(data, obs_keys=(), split=None).demos) == 6
+    code = main(["train", "--policy", "graphpoint", "--data", str(data), "--config", "tiny",
+                 "--steps", "1", "--out", str(tmp_path / "run"), "--exclude-ood-anywhere"])
+    err = capsys.readouterr().err
+    assert code == 0, err
+    assert "leaving out Act ID 1 = Mod OOD 13" in err and "warning" not in err
+    guard("graphpoint", tmp_path / "run", suite_tasks("mod", "ood"))  # no overlap: no refusal
+    from comani.provenance import checkpoint_provenance
+    trained = checkpoint_provenance(tmp_path / "run")["trained_tasks"]
+    assert sorted(e["paper_index"] for e in trained) == [0, 3]

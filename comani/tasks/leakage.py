@@ -195,9 +195,9 @@ def leakage_refusal(overlaps: Iterable[Overlap]) -> str:
             "and table then marks it)")
 
 
-def ood_elsewhere(provenance: Mapping[str, Any]) -> list[str]:
-    """What ``comani train`` warns about: each trained task whose graph is OOD in some suite
-    (``"Act ID 1 = Mod OOD 13 (put/right bowl → stove)"``), with the sequences counting it."""
+def ood_anywhere() -> dict[Graph, list[str]]:
+    """Every composition that counts as OOD in some suite, with the names it goes by there
+    (the atomic OOD task first, then the sequences counting it)."""
     by_graph: dict[Graph, list[str]] = {}
     for task in all_tasks():
         for name, graph in ood_compositions(task):
@@ -205,6 +205,13 @@ def ood_elsewhere(provenance: Mapping[str, Any]) -> list[str]:
                 by_graph.setdefault(graph, []).append(name.split(" (")[0])
             else:
                 by_graph.setdefault(graph, []).insert(0, name)
+    return by_graph
+
+
+def ood_elsewhere(provenance: Mapping[str, Any]) -> list[str]:
+    """What ``comani train`` warns about: each trained task whose graph is OOD in some suite
+    (``"Act ID 1 = Mod OOD 13 (put/right bowl → stove)"``), with the sequences counting it."""
+    by_graph = ood_anywhere()
     warnings = []
     for entry in provenance.get("trained_tasks", []):
         graph = Graph.from_dict(entry)

@@ -326,11 +326,13 @@ def train_baseline(policy: str, model_cls: type[BaselineModel], presets: Mapping
                    data: Any, config: str | BaselineConfig = "small", steps: int | None = None,
                    out_dir: Any = "runs/train", resume: bool = True,
                    variant: str | None = None, init_from: Any = None,
-                   time_limit_s: float | None = None, **train_overrides: Any) -> Any:
+                   time_limit_s: float | None = None, exclude_ood_anywhere: bool = False,
+                   **train_overrides: Any) -> Any:
     """Fit normalisation, cache instruction embeddings, run the shared training loop
     (``init_from``: warm-start from a checkpoint, keeping its normaliser and embeddings;
     ``train_overrides``: :class:`TrainConfig` fields such as ``device`` and ``precision``;
-    ``time_limit_s`` counts from this call).
+    ``time_limit_s`` counts from this call; ``exclude_ood_anywhere``: leave out compositions
+    that are OOD in another suite).
 
     Returns the path of the final checkpoint, which carries everything ``make_policy`` needs.
     """
@@ -350,7 +352,8 @@ def train_baseline(policy: str, model_cls: type[BaselineModel], presets: Mapping
     dataset = WindowDataset(paths, obs_keys=sorted(keys), future_keys=model_cls.future_keys,
                             n_obs=cfg.n_obs_steps, horizon=cfg.horizon,
                             obs_stride=cfg.obs_stride, split="train",
-                            lazy_keys=keys & LAZY_KEYS)
+                            lazy_keys=keys & LAZY_KEYS,
+                            exclude_ood_anywhere=exclude_ood_anywhere)
     init = load_checkpoint(init_from, policy=policy) if init_from is not None else None
     if init is not None:
         normalizer = Normalizer.from_state_dict(init["extra"]["normalizer"])

@@ -38,6 +38,7 @@ from comani.datagen.hdf5 import DemoMeta
 from comani.errors import CoManiError, CoManiFileNotFoundError
 from comani.protocol import ACTION_DIM
 from comani.tasks import PaperIndex, Split, Suite, get_task
+from comani.tasks.leakage import Graph, ood_anywhere
 
 #: Arrays whose future window starts at the current step (they are issued, not observed).
 COMMAND_KEYS = frozenset({"actions"})
@@ -209,7 +210,9 @@ class WindowDataset(Dataset):
 
     ``tasks`` keeps only demos of those paper indices (per suite, e.g. ``{"mod": {0, 1}}`` or a
     list of :class:`comani.tasks.Task`); OOD tasks are dropped unless ``include_ood`` (the paper
-    never trains on them).
+    never trains on them). ``exclude_ood_anywhere`` also drops ID demos whose subtask graph is
+    OOD in *another* suite (Mod ID 7 is Act OOD 7, Act ID 1 is Mod OOD 13), so one model can be
+    reported on every suite; :attr:`excluded` lists the demos left out that way.
     """
 
     def __init__(
@@ -225,6 +228,7 @@ class WindowDataset(Dataset):
         tasks: Iterable[Any] | None = None,
         include_ood: bool = False,
         lazy_keys: Iterable[str] = (),
+        exclude_ood_anywhere: bool = False,
     ) -> None:
         self.paths = [Path(p) for p in ([paths] if isinstance(paths, str | Path) else paths)]
         self.obs_keys = tuple(obs_keys)
@@ -233,6 +237,8 @@ class WindowDataset(Dataset):
         self.n_obs, self.horizon, self.obs_stride = int(n_obs), int(horizon), int(obs_stride)
         self.lazy_keys = frozenset(lazy_keys)
         wanted = _task_filter(tasks)
+        held_out = ood_anywhere() if exclude_ood_anywhere else {}
+        self.excluded: list[DemoInfo] = []
         self.demos: list[DemoInfo] = []
         self._arrays: list[dict[str, np.ndarray]] = []
         self._handles: dict[int, h5py.File] = {}
@@ -255,6 +261,10 @@ class WindowDataset(Dataset):
                         continue
                     if wanted is not None and info.paper_index not in wanted.get(info.suite, ()):
                         continue
+                    if Graph(info.action, info.modifier, info.patient,
+                             info.target or None) in held_out:
+                        self.excluded.append(info)
+                        continue
                     where = f"{path}:{name}"
                     arrays = {}
                     for key in sorted(all_keys - self.lazy_keys):
@@ -274,7 +284,8 @@ class WindowDataset(Dataset):
         if not self.demos:
             raise DatasetFormatError(
                 f"no training demos selected from {', '.join(map(str, self.paths))} "
-                f"(split={split!r}, tasks filter={wanted}, include_ood={include_ood})")
+                f"(split={split!r}, tasks filter={wanted}, include_ood={include_ood}, "
+                f"exclude_ood_anywhere={exclude_ood_anywhere})")
         self._index = np.array([(d, t) for d, info in enumerate(self.demos)
                                 for t in range(info.length)], dtype=np.int64)
 

@@ -62,7 +62,8 @@ class PackReport:
 
 
 def write_pack(sources: Sequence[str | Path], out: str | Path, *, split: str | None = "train",
-               include_ood: bool = False, precision: str = "float16",
+               include_ood: bool = False, exclude_ood_anywhere: bool = False,
+               precision: str = "float16",
                text_encoder: str = "minilm", keys: Sequence[str] = GRAPHPOINT_KEYS,
                compress: bool = True) -> PackReport:
     """Pack the demos training would select from ``sources`` into ``out`` (see module doc).
@@ -78,14 +79,15 @@ def write_pack(sources: Sequence[str | Path], out: str | Path, *, split: str | N
         raise CoManiValueError(f"--out {out} is one of the inputs; write the pack to a new file")
     obs_keys = [k for k in keys if k != "progress"]
     dataset = WindowDataset(paths, obs_keys=obs_keys, future_keys=(), split=split,
-                            include_ood=include_ood)
+                            include_ood=include_ood, exclude_ood_anywhere=exclude_ood_anywhere)
     if dataset.packs:
         raise CoManiValueError("the inputs include a pack; pack the original .hdf5 datasets")
     source_list = [{"path": str(p), "sha256": file_sha256(p)} for p in paths]
     source_index = {str(p): i for i, p in enumerate(paths)}
     language = _language_table(dataset, text_encoder)
     header = {"format": PACK_FORMAT, "comani": __version__, "split": split,
-              "include_ood": include_ood, "precision": precision, "keys": list(keys),
+              "include_ood": include_ood, "exclude_ood_anywhere": exclude_ood_anywhere,
+              "precision": precision, "keys": list(keys),
               "sources": source_list, "text_encoder": text_encoder,
               "fingerprint": dataset.fingerprint()}
     options = {"compression": "gzip", "compression_opts": 4, "shuffle": True} if compress else {}

@@ -72,8 +72,8 @@ def _training_demo_metas(paths: Iterable[str | Path]) -> list[DemoMeta]:
 
 
 def training_leakage_warnings(paths: Iterable[str | Path]) -> list[str]:
-    """One line per trained task that is OOD in some suite (``comani train`` prints them)."""
+    """Each trained task of the data that is OOD in some suite (``"Act ID 1 = Mod OOD 13
+    (put/right bowl → stove)"``); ``comani train`` warns about them, or says it leaves them
+    out."""
     trained = trained_tasks_from_demos(_training_demo_metas(paths))
-    return [f"the data trains {line}: evaluating this checkpoint on that OOD composition will "
-            "be refused (or marked, with --allow-leakage)"
-            for line in ood_elsewhere({"trained_tasks": trained})]
+    return ood_elsewhere({"trained_tasks": trained})

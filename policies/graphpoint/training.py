@@ -107,7 +107,7 @@ def train(data: str | Path | Sequence[str | Path], config: str | GraphPointConfi
           steps: int | None = None, out_dir: str | Path | None = None, resume: bool = True,
           variant: str | None = None, init_from: str | Path | None = None,
           device: str = "cpu", precision: str = "float32", time_limit_s: float | None = None,
-          num_workers: int = 0, **overrides: Any) -> Path:
+          num_workers: int = 0, exclude_ood_anywhere: bool = False, **overrides: Any) -> Path:
     """Train (or resume) GraphPoint; returns the final checkpoint path.
 
     ``init_from`` warm-starts from another run's checkpoint of the same config (continuing
@@ -116,12 +116,14 @@ def train(data: str | Path | Sequence[str | Path], config: str | GraphPointConfi
     (``batch_size=8``, ``text_encoder="fake"``, ...). ``device``, ``precision``,
     ``time_limit_s`` (counted from this call, data loading included) and ``num_workers`` (data
     loader processes: a GPU outruns one) go to the loop's :class:`TrainConfig`.
+    ``exclude_ood_anywhere`` leaves out demos of compositions that are OOD in another suite
+    (:class:`~policies.common.dataset.WindowDataset`).
     """
     deadline = time.monotonic() + time_limit_s if time_limit_s else None
     cfg = get_config(config, variant, **overrides)
     torch.manual_seed(TRAIN_SEED)  # reproducible initial weights and point subsets
     out_dir = Path(out_dir) if out_dir is not None else default_out_dir(cfg)
-    dataset = make_dataset(data, cfg)
+    dataset = make_dataset(data, cfg, exclude_ood_anywhere=exclude_ood_anywhere)
     previous = resume_checkpoint(out_dir, POLICY_NAME) if resume else None
     init = load_checkpoint(init_from, policy=POLICY_NAME) if init_from is not None else None
     stats_from = previous if previous is not None else init
