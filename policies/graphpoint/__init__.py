@@ -37,8 +37,8 @@ SHIPPED_CHECKPOINTS = {"mod": _CHECKPOINTS / "graphpoint-small-mod.pt",
 SHIPPED_CHECKPOINT = SHIPPED_CHECKPOINTS["mod"]
 
 #: The earlier checkpoint trained on CoMani-Mod *and* CoMani-Act ID data (contaminated for Mod
-#: OOD, Act OOD and Seq OOD: the leakage guard refuses those). Kept because committed runs under
-#: results/runs/graphpoint-small-v3-* name it and must re-run from a clone.
+#: OOD, Act OOD and Seq OOD: the leakage guard refuses those). Kept so a clone can see the guard
+#: refuse it (tests/test_leakage.py) and re-run the runs in git history that cite it.
 MOD_ACT_CHECKPOINT = _CHECKPOINTS / "graphpoint-small-mod-act.pt"
 
 __all__ = ["CONFIGS", "MOD_ACT_CHECKPOINT", "PRESETS", "SHIPPED_CHECKPOINT",
