@@ -10,7 +10,8 @@ extrapolates linearly to 600 demos (the fixed part - the language table, headers
 counted once).
 
 ``--learning STEPS`` also checks that float16 loses nothing: ``tiny`` trained STEPS steps on a
-float32 and on a float16 pack of the same demos, open-loop chunk error on the same windows
+float32 and on a float16 pack of the same demos (the float16 one rebuilds the actor keypoints
+from its float16 TCP pose), open-loop chunk error on the same windows
 (``benchmarks/open_loop.py``).
 
     python benchmarks/bench_pack.py --demos 24 --length 186
@@ -74,6 +75,7 @@ def measure(demos: int, length: int, precision: str) -> dict[str, Any]:
         report = write_pack([source], Path(tmp) / "mod.pack.hdf5", precision=precision,
                             text_encoder="fake")
         return {"demos": report.demos, "frames": report.frames, "bytes": report.bytes,
+                "actor_rebuilt": report.actor_rebuilt,
                 "source_bytes": source.stat().st_size,
                 "pack_seconds": time.perf_counter() - start}
 

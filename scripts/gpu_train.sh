@@ -5,7 +5,9 @@
 #
 #   here, once:  bash scripts/gpu_train.sh prepare datasets/mod.hdf5
 #       packs the CoMani-Mod ID training demos (train mask, float16, MiniLM embeddings inside)
-#       into datasets/mod-id.pack.hdf5 and checks that pack <= 48 MiB and that the tree that
+#       with --exclude-ood-anywhere, so the paper-size model obeys the project's rule: Mod ID 7
+#       (its composition is Act OOD 7) is left out, 550 of the 600 demos (~33 MiB). Writes
+#       datasets/mod-id.pack.hdf5 and checks that pack <= 48 MiB and that the tree that
 #       travels (tracked + untracked files + the pack) stays under the 64 MiB carry limit.
 #
 #   on the GPU:  device run, command "bash scripts/gpu_train.sh gpu",
@@ -16,7 +18,8 @@
 #       (c) the weights exported to $OUT as float16 parts of <= 16 MiB (paper: 4 files, 57 MiB),
 #           with metrics.jsonl and the log. At most 8 files come back: 4 weights + bench JSON +
 #           metrics + log = 7.
-#   A dry run on a CPU: OUT=/tmp/out DEVICE=cpu CONFIG=tiny BENCH_STEPS=1 TRAIN_LIMIT=60s ...
+#   A dry run on a CPU, after prepare (python3 must be the venv's here): PATH=$PWD/.venv/bin:$PATH
+#       OUT=/tmp/out DEVICE=cpu CONFIG=tiny BENCH_STEPS=1 TRAIN_LIMIT=60s bash scripts/gpu_train.sh gpu
 #
 # Continue later (CPU or another GPU call): comani train ... --config paper --init-from
 # <returned graphpoint-paper-mod.pt> (weights only: the optimiser restarts with its warm-up).
@@ -31,7 +34,7 @@ prepare)
     : "${2:?usage: bash scripts/gpu_train.sh prepare DATASET.hdf5 [more.hdf5 ...]}"
     shift
     .venv/bin/comani dataset pack "$@" --out "$PACK" --split train --precision float16 \
-        --text-encoder minilm
+        --text-encoder minilm --exclude-ood-anywhere
     .venv/bin/python - "$PACK" <<'EOF'
 import subprocess, sys
 from pathlib import Path
@@ -62,8 +65,9 @@ gpu)
             --device "${DEVICE:-cuda}" --out "$OUT" \
             || echo "bench_policy failed (training goes on)"
         # (b) time-boxed paper training, (c) exported weights
+        # --exclude-ood-anywhere again: a no-op on the prepared pack, the rule if PACK is another
         python3 -m cli.main train --policy graphpoint --config "${CONFIG:-paper}" --data "$PACK" \
-            --device "${DEVICE:-cuda}" --precision bfloat16 --workers 6 \
+            --device "${DEVICE:-cuda}" --precision bfloat16 --workers 6 --exclude-ood-anywhere \
             --time-limit "${TRAIN_LIMIT:-5m}" \
             --out /tmp/graphpoint-paper --export "$OUT/graphpoint-paper-mod.pt"
         cp /tmp/graphpoint-paper/metrics.jsonl "$OUT/metrics.jsonl"

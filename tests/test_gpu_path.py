@@ -19,7 +19,12 @@ from torch import nn
 from cli.main import main
 from comani.tasks import suite_tasks
 from policies.common.dataset import WindowDataset, write_synthetic_dataset
-from policies.common.pack import write_pack
+from policies.common.pack import (
+    ACTOR_POSE_KEYS,
+    REBUILD_TOLERANCE_M,
+    rebuild_actor_points,
+    write_pack,
+)
 from policies.common.runtime import resolve_device, resolve_precision
 from policies.common.training import (
     TrainConfig,
@@ -190,10 +195,13 @@ def test_pack_holds_only_what_graphpoint_reads_plus_provenance(data: Path,
         demo = handle["data/demo_0"]
         stored = {k for k in demo if k != "obs"} | {f"obs/{k}" for k in demo["obs"]}
         assert demo["obs/patient_points"].dtype == np.float16
+        assert demo["obs/patient_points"].chunks == demo["obs/patient_points"].shape
         assert demo["actions"].dtype == np.float32  # actions define the dataset hash
         assert demo["obs/cam_extrinsics"].shape == (1, 4, 4)  # constant: stored once
+        assert demo["obs/actor_points"].shape == (0, 6, 3)  # rebuilt from the TCP pose
         assert handle["language"].attrs["encoder"] == "fake"
-    assert stored == {"actions", *(f"obs/{k}" for k in (*OBS_KEYS, "progress"))}
+    assert stored == {"actions", "obs/gripper_opening",
+                      *(f"obs/{k}" for k in (*OBS_KEYS, "progress"))}
     assert {k for k in (*OBS_KEYS, *FUTURE_KEYS, *START_KEYS)} <= {"actions", *OBS_KEYS}
     assert header["sources"] == [{"path": str(data), "sha256": header["sources"][0]["sha256"]}]
     source, packed = _graphpoint_dataset(data), _graphpoint_dataset(packs["float16"])
@@ -218,6 +226,61 @@ def test_pack_and_hdf5_give_the_same_samples(data: Path, packs: dict[str, Path],
                 assert a[part][key].dtype == b[part][key].dtype, (part, key)
                 np.testing.assert_allclose(b[part][key], a[part][key], rtol=0, atol=tolerance)
         assert a["progress"] == pytest.approx(b["progress"], abs=tolerance)
+
+
+def test_rebuilt_actor_keypoints_are_perceptions_within_float16_rounding(
+        data: Path, packs: dict[str, Path]) -> None:
+    from comani.sim.gripper_keypoints import gripper_keypoints
+    from comani.sim.rotations import quat_to_matrix
+
+    rng = np.random.default_rng(0)
+    quat = rng.normal(size=(50, 4))
+    pose = {"eef_pos": rng.normal(size=(50, 3)), "eef_quat": quat / np.linalg.norm(quat, axis=1,
+                                                                                 keepdims=True),
+            "gripper_opening": rng.choice([0.0, 0.04, 0.08], (50, 1)),
+            "cam_extrinsics": np.repeat(np.eye(4)[None], 50, 0)}
+    pose["cam_extrinsics"][:, :3, :3] = [quat_to_matrix(q) for q in pose["eef_quat"][::-1]]
+    pose["cam_extrinsics"][:, :3, 3] = rng.normal(size=(50, 3))
+    per_frame = [(gripper_keypoints(p, quat_to_matrix(q), float(o[0])) - e[:3, 3]) @ e[:3, :3]
+                 for p, q, o, e in zip(*pose.values(), strict=True)]  # CameraModel's transform
+    np.testing.assert_allclose(rebuild_actor_points(pose), per_frame, rtol=0, atol=1e-12)
+
+    keys = ["actor_points", *ACTOR_POSE_KEYS]
+    source = WindowDataset(data, obs_keys=keys, future_keys=())
+    half = WindowDataset(packs["float16"], obs_keys=OBS_KEYS, future_keys=())
+    exact = WindowDataset(packs["float32"], obs_keys=OBS_KEYS, future_keys=())
+    for demo in range(len(source.demos)):
+        stored = source.demo_array(demo, "actor_points")
+        from_source_pose = rebuild_actor_points({k: source.demo_array(demo, k)
+                                                 for k in ACTOR_POSE_KEYS})
+        np.testing.assert_allclose(from_source_pose, stored, rtol=0, atol=1e-6)  # float32
+        rebuilt = half.demo_array(demo, "actor_points")
+        assert rebuilt.dtype == stored.dtype and rebuilt.shape == stored.shape
+        float16_error = np.abs(stored.astype(np.float16) - stored).max()
+        assert np.abs(rebuilt - stored).max() <= max(2 * float16_error, REBUILD_TOLERANCE_M / 2)
+        assert np.array_equal(exact.demo_array(demo, "actor_points"), stored)  # kept verbatim
+    with h5py.File(packs["float32"]) as handle:
+        assert handle["data/demo_0/obs/actor_points"].shape == (30, 6, 3)
+
+
+def test_pack_keeps_keypoints_the_pose_does_not_reproduce(data: Path, tmp_path: Path) -> None:
+    moved = tmp_path / "moved.hdf5"
+    moved.write_bytes(data.read_bytes())
+    with h5py.File(moved, "r+") as handle:
+        handle["data/demo_1/obs/actor_points"][5] += 0.005  # 5 mm off the gripper geometry
+    report = write_pack([moved], tmp_path / "p.hdf5", text_encoder="fake")
+    assert report.actor_rebuilt == report.demos - 1
+    with h5py.File(report.path) as handle:
+        names = {str(handle[f"data/{n}"].attrs["source_name"]): n for n in handle["data"]}
+        kept = handle[f"data/{names['demo_1']}/obs/actor_points"]
+        assert kept.shape == (30, 6, 3) and kept.dtype == np.float16
+        assert "obs/gripper_opening" not in handle[f"data/{names['demo_1']}"]
+    source = WindowDataset(moved, obs_keys=["actor_points"], future_keys=())
+    packed = WindowDataset(report.path, obs_keys=["actor_points"], future_keys=())
+    for demo in range(len(source.demos)):
+        np.testing.assert_allclose(packed.demo_array(demo, "actor_points"),
+                                   source.demo_array(demo, "actor_points"), rtol=0,
+                                   atol=REBUILD_TOLERANCE_M)
 
 
 def test_training_on_a_float32_pack_is_identical_to_the_hdf5(data: Path, packs: dict[str, Path],
@@ -249,6 +312,28 @@ def test_cli_pack_refuses_bad_input_in_one_line(data: Path, tmp_path: Path,
     assert main(["dataset", "pack", str(data), "--out", str(tmp_path / "p.hdf5"),
                  "--text-encoder", "fake"]) == 0
     assert "packed 8 demos" in capsys.readouterr().out
+
+
+def test_a_pack_of_an_unknown_format_is_refused_in_one_line(
+        packs: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A newer CoMani's pack must not be misread by an older reader (format 2 dropped arrays
+    that format 1 stored): the reader names the format and the two ways out."""
+    import json
+    import shutil
+
+    import h5py
+
+    from policies.common.dataset import PACK_ATTR
+
+    future = tmp_path / "future.pack.hdf5"
+    shutil.copy(packs["float16"], future)
+    with h5py.File(future, "r+") as handle:
+        header = json.loads(handle.attrs[PACK_ATTR])
+        handle.attrs[PACK_ATTR] = json.dumps({**header, "format": 99})
+    assert main(["train", "--policy", "graphpoint", "--config", "tiny", "--data", str(future),
+                 "--steps", "1", "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "pack of format 99" in err[0] and "re-pack" in err[0], err
 
 
 # -- no simulator on the training path ---------------------------------------------------------

@@ -46,6 +46,12 @@ COMMAND_KEYS = frozenset({"actions"})
 TOP_LEVEL_KEYS = frozenset({"actions", "states", "rewards", "dones"})
 #: Root attribute that marks a training pack (JSON header, see policies.common.pack).
 PACK_ATTR = "comani_pack"
+#: Pack format versions this reader understands (``policies.common.pack`` writes the newest):
+#: 2 stores no actor keypoints in float16 packs and rebuilds them from the TCP pose.
+PACK_FORMATS = (1, 2)
+#: Attribute of a pack's empty array whose frames are rebuilt on reading (the actor keypoints,
+#: from the TCP pose: policies.common.pack.rebuild_actor_points).
+REBUILT_ATTR = "rebuilt_from"
 #: Per-frame shapes of the contract's observations (docs/datagen.md), checked on load.
 FRAME_SHAPES: dict[str, tuple[int, ...]] = {
     "actions": (ACTION_DIM,), "eef_pos": (3,), "eef_quat": (4,), "gripper_opening": (1,),
@@ -154,18 +160,37 @@ def _read_demo_info(file_index: int, name: str, group: h5py.Group, path: Path,
 def read_pack_header(handle: h5py.File) -> dict[str, Any] | None:
     """The JSON header of a training pack; None for an ordinary dataset file."""
     raw = handle.attrs.get(PACK_ATTR)
-    return None if raw is None else json.loads(raw)
+    if raw is None:
+        return None
+    header = json.loads(raw)
+    if header.get("format", 1) not in PACK_FORMATS:
+        raise DatasetFormatError(
+            f"{handle.filename} is a training pack of format {header.get('format')!r}, which "
+            f"this CoMani reads only in formats {', '.join(map(str, PACK_FORMATS))}; update "
+            "CoMani, or re-pack the source dataset with this version (`comani dataset pack`)")
+    return header
 
 
 def read_array(group: h5py.Group, key: str) -> np.ndarray:
     """A demo array as the source dataset stored it: a pack's float16 copies come back in the
-    source dtype and per-demo constants (stored once) are repeated over the frames."""
+    source dtype, per-demo constants (stored once) are repeated over the frames, and actor
+    keypoints left out of a pack are rebuilt from the TCP pose."""
     data = group[array_path(key)]
-    array = np.asarray(data[()])
-    if "repeat" in data.attrs:
-        array = np.repeat(array, int(data.attrs["repeat"]), axis=0)
-    if "dtype" in data.attrs:
-        array = array.astype(str(data.attrs["dtype"]))
+    if REBUILT_ATTR in data.attrs:
+        from policies.common.pack import ACTOR_POSE_KEYS, rebuild_actor_points  # imports this
+
+        pose = {name: read_array(group, name) for name in ACTOR_POSE_KEYS}
+        return rebuild_actor_points(pose).astype(data.dtype)
+    return decode_array(np.asarray(data[()]), data.attrs)
+
+
+def decode_array(stored: np.ndarray, attrs: Any) -> np.ndarray:
+    """A pack array back in its source form (``repeat`` count, source ``dtype``)."""
+    array = stored
+    if "repeat" in attrs:
+        array = np.repeat(array, int(attrs["repeat"]), axis=0)
+    if "dtype" in attrs:
+        array = array.astype(str(attrs["dtype"]))
     return array
 
 
