@@ -133,6 +133,14 @@ def evaluate(
             help=f"Perception stress setting: {PERCEPTION_FORMS}. Part of the run's identity.",
         ),
     ] = "oracle",
+    isolate: Annotated[
+        str,
+        typer.Option(
+            "--isolate",
+            help="Run the policy in a process of its own, out of reach of the simulator, "
+            "checkers and records: auto (every policy that is not CoMani's own), yes or no.",
+        ),
+    ] = "auto",
     env_factory: Annotated[
         str | None,
         typer.Option(
@@ -162,7 +170,7 @@ def evaluate(
         variant=variant, record=record, seed=seed, max_steps=max_steps, image_size=image_size,
         policy_kwargs=parse_policy_args(policy_arg or []), env_factory=env_factory,
         episode_fn=episode_fn, allow_leakage=allow_leakage, policy_timeout=policy_timeout,
-        perception=perception)
+        perception=perception, isolate=isolate)
     summary = evaluate_request(
         request, progress=rich_progress(evaluate_columns) if progress else NoProgress)
     console = Console()

@@ -56,8 +56,12 @@ ALWAYS_WRITTEN = ("schema", "comani_version", "checkers_version", "suite", "pape
                   "code_id", "split", "instruction", "init_index", "switch", "seed", "policy",
                   "checkpoint", "checkpoint_sha256", "variant", "config", "result", "wall_time",
                   "replay")
-#: Record fields (at any depth) that legitimately differ between two plays of one episode.
-VOLATILE_FIELDS = frozenset({"wall_time"})
+#: Written only when true: the policy ran in a process of its own (``--isolate``). Absent in
+#: in-process records and in those from before the field; never part of the identity.
+ISOLATED_KEY = "policy_isolated"
+#: Record fields (at any depth) that legitimately differ between two plays of one episode
+#: (isolation changes where the policy runs, never a result).
+VOLATILE_FIELDS = frozenset({"wall_time", ISOLATED_KEY})
 
 
 class RecordError(CoManiError, ValueError):
@@ -77,8 +81,9 @@ class EpisodeRecord:
     """One episode's record. Field order is the key order on disk.
 
     Optional groups are written only when present: the provenance fields when ``training_data``
-    is set, the error fields when ``status`` is. Keys this version does not know are kept in
-    ``extra`` (written last), so reading and rewriting a record loses nothing.
+    is set, the error fields when ``status`` is, ``policy_isolated`` when true. Keys this
+    version does not know are kept in ``extra`` (written last), so reading and rewriting a
+    record loses nothing.
     """
 
     suite: str
@@ -109,6 +114,7 @@ class EpisodeRecord:
     status: str | None = None
     error: str | None = None
     error_type: str | None = None
+    policy_isolated: bool = False
     extra: dict[str, Any] = field(default_factory=dict)
 
     @classmethod
@@ -136,6 +142,8 @@ class EpisodeRecord:
             out.update((name, getattr(self, name)) for name in PROVENANCE_KEYS)
         if self.status:
             out.update((name, getattr(self, name)) for name in STATUS_KEYS)
+        if self.policy_isolated:
+            out[ISOLATED_KEY] = True
         out.update(self.extra)
         return out
 

@@ -11,7 +11,9 @@ language can speak it. A session:
    the server answers ``{"ok": true}``;
 3. ``infer``: the client sends the observation dict (plus ``"prompt"``: the active instruction),
    the server answers ``{"actions": (H, 7), "progress": float}``;
-4. a server-side exception is answered with ``{"__error__": "<message>"}``, which fails that
+4. ``seed`` (sent by ``comani evaluate --isolate``'s client only): ``{"__comani__": "seed",
+   "seed": int}`` calls the policy's ``set_seed`` if it has one, answered ``{"ok": true}``;
+5. a server-side exception is answered with ``{"__error__": "<message>"}``, which fails that
    episode on the client with the server's message; so is a request the server cannot read
    (not msgpack, a text or empty frame, an array whose bytes do not fit its shape and dtype),
    and the connection stays open.
@@ -367,6 +369,10 @@ def _answer(policy: Policy, message: Mapping[str, Any]) -> dict[str, Any]:
         if message.get("__comani__") == "reset":
             policy.reset(message["instruction"],
                          subtask_from_dict(message["graph"], message["instruction"]))
+            return {"ok": True}
+        if message.get("__comani__") == "seed":  # comani.evaluation.isolation sends it
+            if callable(getattr(policy, "set_seed", None)):
+                policy.set_seed(int(message["seed"]))
             return {"ok": True}
         out = policy.infer({k: v for k, v in message.items() if k != "prompt"})
         return {key: value for key, value in out.items() if key in ("actions", "progress")}

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from comani.evaluation.isolation import ISOLATE_MODES, IsolationError, probe_policy, should_isolate
 from comani.evaluation.records import RunConfig, portable_path, sha256_of
 from comani.evaluation.rollout import Switch
 from comani.evaluation.worker import (
@@ -76,6 +77,9 @@ class EvaluationRequest:
     policy_timeout: float | None = None
     #: A ``--perception`` spec (comani.sim.perception_spec), part of the run's identity.
     perception: str | None = None
+    #: ``--isolate``: run the policy in a process of its own (auto: unless it is CoMani's own).
+    #: Not part of the identity: it changes where the policy runs, never a result.
+    isolate: str = "auto"
 
     def __post_init__(self) -> None:
         if self.image_size < 1:
@@ -93,7 +97,15 @@ class EvaluationRequest:
         if self.record not in RECORD_MODES:
             raise EvaluationError(f"unknown record mode {self.record!r}; choose one of: "
                                   f"{', '.join(RECORD_MODES)}")
+        if self.isolate not in ISOLATE_MODES:
+            raise EvaluationError(f"unknown --isolate {self.isolate!r}; choose one of: "
+                                  f"{', '.join(ISOLATE_MODES)}")
         object.__setattr__(self, "policy_kwargs", dict(self.policy_kwargs or {}))
+
+    @property
+    def isolated(self) -> bool:
+        """Whether each worker runs the policy in a child process (``--isolate``)."""
+        return should_isolate(self.policy, self.isolate)
 
     @property
     def perception_name(self) -> str:
@@ -125,12 +137,24 @@ class EvaluationRequest:
         if not chosen:
             raise EvaluationError(f"--tasks {self.tasks!r} selects no {suite.title} task")
         trials = default_trials(suite) if self.trials is None else self.trials
-        # unknown names fail here, listing the valid; the factory declares the point mode
-        point_mode = declared_point_mode(resolve(self.policy, POLICIES, "policy"))
         checkpoint = self.checkpoint
+        if self.isolated:  # its module is imported by a child only, never by the evaluator
+            try:
+                point_mode, found = probe_policy(self.policy, variant=self.variant,
+                                                 suite=suite.value,
+                                                 policy_kwargs=self.policy_kwargs,
+                                                 default_checkpoint=checkpoint is None)
+            except IsolationError as exc:
+                raise EvaluationError(f"could not read policy {self.policy!r}: {exc}") from None
+        else:
+            # unknown names fail here, listing the valid; the factory declares the point mode
+            point_mode = declared_point_mode(resolve(self.policy, POLICIES, "policy"))
+            found = None
+            if checkpoint is None:
+                found = default_checkpoint(self.policy, self.variant, suite=suite.value,
+                                           **self.policy_kwargs)
         if checkpoint is None:  # record the weights the policy will load on its own
-            checkpoint = default_checkpoint(self.policy, self.variant, suite=suite.value,
-                                            **self.policy_kwargs)
+            checkpoint = found
         stored, sha = checkpoint, None
         if checkpoint is not None and Path(checkpoint).exists():
             checkpoint = str(Path(checkpoint).resolve())
@@ -157,4 +181,4 @@ class EvaluationRequest:
             env_factory=self.env_factory or DEFAULT_ENV_FACTORY,
             episode_fn=self.episode_fn or DEFAULT_EPISODE_FN,
             policy_timeout_s=self.policy_timeout, perception=config.perception,
-            point_mode=config.point_mode)
+            point_mode=config.point_mode, isolated=self.isolated)

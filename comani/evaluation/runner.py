@@ -93,6 +93,7 @@ def make_record(config: RunConfig, spec: EpisodeSpec, outcome: Mapping[str, Any]
         checkers_version=config.checkers_version, seed=spec.seed, checkpoint=config.checkpoint,
         checkpoint_sha256=config.checkpoint_sha256, config=config.to_dict(),
         wall_time=outcome["wall_time"], replay=outcome.get("replay"), **provenance, **status,
+        policy_isolated=bool(outcome.get("policy_isolated")),
     ).to_dict()
 
 

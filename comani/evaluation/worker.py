@@ -9,8 +9,6 @@ do not survive pickling or forking.
 from __future__ import annotations
 
 import errno
-import random
-import sys
 import threading
 import time
 import traceback
@@ -19,11 +17,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from comani.errors import CoManiError
 from comani.evaluation.errors import InfrastructureError, PolicyTimeoutError
 from comani.evaluation.records import ERROR_STATUS, REPLAYS_DIR, DiskFullError
+from comani.evaluation.seeding import seed_everything
 from comani.importing import load_target
 from comani.protocol import PROPRIO_KEYS, Policy, declared_point_mode
 from comani.tasks import CodeId, Suite, Task, get_task
@@ -83,6 +80,9 @@ class WorkerConfig:
     #: The policy's ``point_mode`` (its factory's declaration, in the run's identity); only
     #: "track" is passed to the episode function, so fakes without the argument keep working.
     point_mode: str = "sample"
+    #: Build and run the policy in a process of its own (``--isolate``, decided by the request):
+    #: it then cannot reach the simulator, the checkers or the records (isolation.py).
+    isolated: bool = False
 
 
 class EpisodeWorker:
@@ -107,8 +107,15 @@ class EpisodeWorker:
 
         config = self.config
         try:
-            policy = make_policy(config.policy, checkpoint=config.checkpoint,
-                                 variant=config.variant, **dict(config.policy_kwargs))
+            if config.isolated:
+                from comani.evaluation.isolation import start_isolated_policy
+
+                policy = start_isolated_policy(config.policy, checkpoint=config.checkpoint,
+                                               variant=config.variant,
+                                               policy_kwargs=config.policy_kwargs)
+            else:
+                policy = make_policy(config.policy, checkpoint=config.checkpoint,
+                                     variant=config.variant, **dict(config.policy_kwargs))
         except (Exception, SystemExit) as exc:
             raise EvaluationError(f"could not build policy {config.policy!r}: "
                                   f"{type(exc).__name__}: {exc}") from None
@@ -156,6 +163,8 @@ class EpisodeWorker:
         error: str | None = None
         failure: BaseException | None = None
         try:
+            if self.config.isolated:  # the child's RNGs and set_seed, as ours are seeded here
+                self._policy.call("set_seed", self._policy.seed_process, spec.seed)
             result = self._episode_fn(
                 self._env, self._player, task, spec.init_index, switch=spec.switch,
                 seed=spec.seed, max_steps=self.config.max_steps,
@@ -176,7 +185,8 @@ class EpisodeWorker:
                 what = ("could not be evaluated" if isinstance(exc, InfrastructureError)
                         else "the simulator or renderer raised")
                 result, error, failure = None, _reason(what, exc), exc
-        if self._policy.timed_out:  # a hung call may still change the policy: use a fresh one
+        # a hung call may still change the policy, a lost process serves no more: a fresh one
+        if self._policy.timed_out or (self.config.isolated and self._policy.process_lost):
             self._close_policy()
         wall_time = time.perf_counter() - start
         kept = replay.finish(bool(result and result.get("success"))) if replay else None
@@ -185,6 +195,8 @@ class EpisodeWorker:
             "wall_time": wall_time,
             "replay": str(kept.relative_to(self.config.out_dir)) if kept else None,
         }
+        if self.config.isolated:
+            outcome["policy_isolated"] = True
         if failure is not None:
             outcome.update(status=ERROR_STATUS, error=error, error_type=type(failure).__name__)
         return outcome
@@ -239,16 +251,17 @@ class _GuardedPolicy:
         self.timed_out = False
 
     def reset(self, instruction: str, graph: Any) -> None:
-        self._call("reset", self._policy.reset, instruction, graph)
+        self.call("reset", self._policy.reset, instruction, graph)
 
     def infer(self, obs: Mapping[str, Any]) -> dict[str, Any]:
-        return self._call("infer", self._policy.infer, obs)
+        return self.call("infer", self._policy.infer, obs)
 
     def is_fault(self, exc: BaseException) -> bool:
         fault = self.last_fault
         return fault is not None and fault in (exc, exc.__cause__, exc.__context__)
 
-    def _call(self, name: str, method: Callable[..., Any], *args: Any) -> Any:
+    def call(self, name: str, method: Callable[..., Any], *args: Any) -> Any:
+        """``method(*args)``, timed and with its faults remembered as ``policy.<name>``'s."""
         try:
             if self.timeout_s is None:
                 return method(*args)
@@ -291,7 +304,7 @@ class _GuardedPolicy:
     def __getattr__(self, name: str) -> Any:  # control, set_seed, ... of the wrapped policy
         value = getattr(self._policy, name)
         if name == "set_seed" and callable(value):
-            return lambda seed: self._call("set_seed", value, seed)
+            return lambda seed: self.call("set_seed", value, seed)
         return value
 
 
@@ -334,14 +347,6 @@ def failed_result(task: Task, exc: BaseException, wall_time: float) -> dict[str,
         "wall_time": wall_time,
         "error": reason,
     }
-
-
-def seed_everything(seed: int) -> None:
-    """Seed every global RNG a policy might draw from, so any worker replays an episode alike."""
-    random.seed(seed)
-    np.random.seed(seed % 2**32)
-    if "torch" in sys.modules:
-        sys.modules["torch"].manual_seed(seed)
 
 
 def _callable(target: Callable[..., Any] | str) -> Callable[..., Any]:
