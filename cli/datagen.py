@@ -321,6 +321,11 @@ def add_obs(
         int | None,
         typer.Option("--image-size", min=16, help="Image side (default: the dataset's)."),
     ] = None,
+    workers: Annotated[
+        int,
+        typer.Option("--workers", "-w", min=1, help="Render demos in this many processes "
+                     "(one per core; the copy is the same)."),
+    ] = 1,
 ) -> None:
     """Render extra observations (images, scene points) from the stored states into a copy;
     ``--point-mode track`` re-perceives the entity points as tracks."""
@@ -339,7 +344,7 @@ def add_obs(
             bar = progress.add_task("rendering", total=total)
             report = add_observations(path, out, keys, per_task=per_task, image_size=image_size,
                                       on_demo=lambda _: progress.advance(bar),
-                                      point_mode=point_mode)
+                                      point_mode=point_mode, workers=workers)
     except (DatasetError, ValueError) as exc:
         _fail(str(exc))
     console.print(f"[green]{report.demos} demos ({report.steps} steps) with "
@@ -390,7 +395,8 @@ def pack_cmd(
     precision: Annotated[
         str,
         typer.Option(
-            "--precision", help="float16 (points, TCP pose, progress) or float32 (exact)."
+            "--precision", help="float16 (points, TCP pose, progress; the actor keypoints "
+            "rebuilt from the pose) or float32 (exact)."
         ),
     ] = "float16",
     text_encoder: Annotated[

@@ -20,12 +20,23 @@ image / point-cloud baselines need them. Because every demo stores its MuJoCo st
 added afterwards (as robomimic's ``dataset_states_to_obs`` does): restore each state, render,
 and write a copy of the dataset with the new ``obs/<key>`` arrays. ``per_task`` keeps the first N
 demos of each task, for a small training set on a CPU.
+
+Every added array is what the evaluator's ``env.observe`` returns for that state at step ``t``
+of an episode whose perception is seeded with the demo's seed (the seeding of
+:func:`perceive_states`; ``scene_points`` are a random draw per step). Rendering is the cost
+(about 30 ms of CPU for RGB and 20 ms for depth at 128 px, software GL), so add-obs draws as
+little as gives the same arrays (``Cameras.render(fewest_draws=True)``: depth read from the RGB
+draw, no segmentation) and spreads demos over ``workers`` processes; ``tests/test_add_obs.py``
+checks both against ``env.observe``. Every frame is rendered: the trainers read windows at
+every step.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Sequence
+import os
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -35,7 +46,9 @@ import numpy as np
 from comani.datagen.hdf5 import OPTIONAL_OBS, Dataset, DatasetWriter, open_dataset
 from comani.datagen.verify import dataset_env, demo_task
 from comani.errors import CoManiValueError
+from comani.processes import exit_with_parent
 from comani.protocol import DEFAULT_POINT_MODE, POINT_MODES
+from comani.sim.camera import FrameSource, RenderedFrame
 from comani.sim.perception import (
     POINTS_PER_ENTITY,
     POLICY_CALL_STRIDE,
@@ -43,6 +56,7 @@ from comani.sim.perception import (
     world_from_body,
 )
 from comani.sim.perception_spec import parse_perception
+from comani.sim.robosuite_model import DEFAULT_CAMERA
 
 #: Observation keys whose value depends on earlier observations (the entity tracks).
 ENTITY_POINT_KEYS = frozenset({"patient_points", "target_points"})
@@ -150,24 +164,127 @@ def reference_camera(env: Any) -> Any:
     return env.cameras.camera_model()
 
 
-def render_observations(env: Any, states: np.ndarray, keys: Sequence[str]
+class FewestDraws:
+    """The env's cameras rendering with ``fewest_draws``: the same frames, fewer GL draws."""
+
+    def __init__(self, cameras: Any) -> None:
+        self.cameras = cameras
+
+    def render(self, images: frozenset[str], width: int | None = None,
+               height: int | None = None, camera: str = DEFAULT_CAMERA) -> RenderedFrame:
+        return self.cameras.render(images, width, height, camera, fewest_draws=True)
+
+
+def render_observations(env: Any, states: Sequence[np.ndarray], keys: Sequence[str], *,
+                        perception_seed: Sequence[int] | int = 0, fewest_draws: bool = True
                         ) -> dict[str, np.ndarray]:
-    """``keys`` observed at every state (restored with ``set_state``, nothing simulated)."""
+    """``keys`` at every state (restored with ``set_state``, nothing simulated), as
+    ``env.observe`` gives them at step ``t`` of an episode seeded with ``perception_seed``.
+
+    ``fewest_draws=False`` calls ``env.observe`` itself (the evaluator's path, and add-obs's
+    before it drew less): the reference the tests and ``benchmarks/add_obs_speed.py`` compare.
+    """
+    keys = tuple(dict.fromkeys(keys))
+    perception = env.perception
+    perception.reset()
+    perception.rng = np.random.default_rng(perception_seed)
+    cameras: FrameSource = FewestDraws(env.cameras) if fewest_draws else env.cameras
+    wanted = frozenset(keys)
     frames: dict[str, list[np.ndarray]] = {k: [] for k in keys}
-    for state in states:
+    for t, state in enumerate(states):
         env.set_state(np.asarray(state, dtype=float))
-        obs = env.observe(keys)
+        env.step_count = t  # the step the evaluator would be at (its per-step draws)
+        if fewest_draws:  # env.observe's camera keys, without the proprioception
+            obs = perception.observe(cameras, env.world_state(), env.geometry, env.subtask,
+                                     wanted)
+        else:
+            obs = env.observe(keys)
         for key in keys:
             frames[key].append(np.asarray(obs[key]))
     return {k: np.stack(v) for k, v in frames.items()}
 
 
+@dataclass(frozen=True)
+class RenderJob:
+    """What every demo of one add-obs run gets (a worker process rebuilds its env from it)."""
+
+    src: str
+    keys: tuple[str, ...]
+    image_size: int
+    point_mode: str | None = None
+    fewest_draws: bool = True
+
+    def make_env(self, dataset: Dataset) -> Any:
+        env = dataset_env(dataset, image_size=self.image_size)
+        if self.point_mode is not None:
+            env.set_perception(perception_from_spec(parse_perception(None),
+                                                    mode=self.point_mode))
+        return env
+
+    def observations(self, env: Any, demo: Any) -> dict[str, np.ndarray]:
+        """The new ``obs`` arrays of one demo."""
+        env.set_subtask(demo_task(demo).subtasks[0])
+        seed = int(demo.meta.get("seed", 0))
+        obs = render_observations(env, demo.states, self.keys, perception_seed=seed,
+                                  fewest_draws=self.fewest_draws) if self.keys else {}
+        if self.point_mode is not None:  # as the evaluator perceives them (its cadence, draws)
+            obs.update(perceive_states(env, demo.states, tuple(sorted(ENTITY_POINT_KEYS)),
+                                       perception_seed=seed))
+        return obs
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _start_worker(job: RenderJob, parent_pid: int) -> None:
+    """Pool initializer: one env per worker, one software-GL thread (the workers are the
+    parallelism on a 2-core machine), and an exit when the parent dies."""
+    os.environ.setdefault("LP_NUM_THREADS", "1")
+    exit_with_parent(parent_pid)
+    dataset = open_dataset(job.src)
+    _WORKER.update(job=job, dataset=dataset, env=job.make_env(dataset))
+
+
+def _render_in_worker(name: str) -> dict[str, np.ndarray]:
+    return _WORKER["job"].observations(_WORKER["env"], _WORKER["dataset"].demo(name))
+
+
+def _rendered(job: RenderJob, dataset: Dataset, names: Sequence[str], workers: int
+              ) -> Iterator[dict[str, np.ndarray]]:
+    """Each demo's new arrays, in ``names`` order (computed here, or by ``workers`` processes)."""
+    if workers <= 1:
+        env = job.make_env(dataset)
+        try:
+            for name in names:
+                yield job.observations(env, dataset.demo(name))
+        finally:
+            env.close()
+        return
+    import multiprocessing
+
+    # spawn, not fork: MuJoCo/EGL contexts do not survive a fork
+    with ProcessPoolExecutor(max_workers=min(workers, len(names)),
+                             mp_context=multiprocessing.get_context("spawn"),
+                             initializer=_start_worker, initargs=(job, os.getpid())) as pool:
+        results = pool.map(_render_in_worker, names)
+        try:
+            yield from results
+        except BaseException:
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+
+
 def add_observations(src: str | Path, out: str | Path, keys: Sequence[str],
                      per_task: int | None = None, image_size: int | None = None,
                      on_demo: Callable[[str], None] | None = None,
-                     point_mode: str | None = None) -> AddObsReport:
+                     point_mode: str | None = None, workers: int = 1,
+                     fewest_draws: bool = True) -> AddObsReport:
     """Copy ``src`` to ``out`` with ``keys`` rendered for every kept demo; ``point_mode``
-    re-perceives ``patient_points`` / ``target_points`` in that mode (see the module doc)."""
+    re-perceives ``patient_points`` / ``target_points`` in that mode (see the module doc).
+
+    ``workers`` > 1 renders demos in that many processes (the copy is the same, demo for demo);
+    ``fewest_draws=False`` renders through ``env.observe`` itself (the reference path).
+    """
     keys = tuple(dict.fromkeys(keys))
     unknown = sorted(set(keys) - set(OPTIONAL_OBS))
     if point_mode is not None and point_mode not in POINT_MODES:
@@ -177,6 +294,8 @@ def add_observations(src: str | Path, out: str | Path, keys: Sequence[str],
         raise CoManiValueError(
             f"--obs must name some of {', '.join(OPTIONAL_OBS)} (got {list(keys)})"
         )
+    if workers < 1:
+        raise CoManiValueError(f"--workers {workers}: use 1 or more processes")
     src, out = Path(src), Path(out)
     if src.resolve() == out.resolve():
         raise CoManiValueError(f"--out {out} is the input file; write the copy elsewhere")
@@ -184,12 +303,12 @@ def add_observations(src: str | Path, out: str | Path, keys: Sequence[str],
         env_kwargs = dict(dataset.env_args.get("env_kwargs", {}))
         if image_size is not None:
             env_kwargs["image_size"] = int(image_size)
-        env = dataset_env(dataset, image_size=int(env_kwargs.get("image_size", 128)))
+        job = RenderJob(str(src), keys, int(env_kwargs.get("image_size", 128)), point_mode,
+                        fewest_draws)
         env_args = {**dataset.env_args, "env_kwargs": env_kwargs}
         entity_keys: tuple[str, ...] = ()
         if point_mode is not None:
             entity_keys = tuple(sorted(ENTITY_POINT_KEYS))
-            env.set_perception(perception_from_spec(parse_perception(None), mode=point_mode))
             env_args["perception"] = {**dict(env_args.get("perception") or {}),
                                       "point_mode": point_mode}
         meta = {k: v for k, v in dataset.meta.items() if k not in _WRITER_META}
@@ -201,14 +320,9 @@ def add_observations(src: str | Path, out: str | Path, keys: Sequence[str],
                                scene_set_version=str(dataset.meta.get("scene_set_version")),
                                extra_meta=meta)
         try:
-            for name in names:
+            for name, obs in zip(names, _rendered(job, dataset, names, workers), strict=True):
                 demo = dataset.demo(name)
-                env.set_subtask(demo_task(demo).subtasks[0])
-                demo.obs.update(render_observations(env, demo.states, keys))
-                if entity_keys:  # as the evaluator perceives them (its cadence, its draws)
-                    demo.obs.update(perceive_states(
-                        env, demo.states, entity_keys,
-                        perception_seed=int(demo.meta.get("seed", 0))))
+                demo.obs.update(obs)
                 writer.add(demo, valid=name in valid)
                 steps += demo.num_samples
                 if on_demo is not None:
@@ -216,7 +330,5 @@ def add_observations(src: str | Path, out: str | Path, keys: Sequence[str],
         except BaseException:
             writer.abort()
             raise
-        finally:
-            env.close()
         writer.close()
     return AddObsReport(out=out, demos=len(names), steps=steps, keys=(*keys, *entity_keys))

@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import multiprocessing
 import os
-import threading
-import time
 from collections.abc import Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -18,6 +16,7 @@ from multiprocessing import util
 from typing import Any, Protocol
 
 from comani.evaluation.worker import EpisodeSpec, EpisodeWorker, EvaluationError, WorkerConfig
+from comani.processes import exit_with_parent
 
 BACKENDS = ("local", "ray")
 #: Start method of local workers: a fresh interpreter, so no MuJoCo/EGL/torch state is inherited.
@@ -54,24 +53,6 @@ class InProcessBackend:
 
 # One worker per pool process, built on that process's first episode.
 _PROCESS_WORKER: EpisodeWorker | None = None
-#: How often a pool process checks that the evaluation that started it is still alive.
-PARENT_POLL_S = 1.0
-
-
-def _exit_with_parent(parent_pid: int) -> None:
-    """Pool initializer: end this worker when its parent dies.
-
-    ``kill -9`` of the ``comani evaluate`` process alone (not its process group) would
-    otherwise leave every pool worker blocked on the task queue for ever, holding its env
-    (about 1 GB each); the rerun that resumes the run would start N more.
-    """
-
-    def watch() -> None:
-        while os.getppid() == parent_pid:
-            time.sleep(PARENT_POLL_S)
-        os._exit(1)
-
-    threading.Thread(target=watch, name="comani-parent-watch", daemon=True).start()
 
 
 def _run_in_process(config: WorkerConfig, spec: EpisodeSpec) -> Outcome:
@@ -90,7 +71,7 @@ class ProcessPoolBackend:
         self.config = config
         self.pool = ProcessPoolExecutor(max_workers=workers,
                                         mp_context=multiprocessing.get_context(START_METHOD),
-                                        initializer=_exit_with_parent, initargs=(os.getpid(),))
+                                        initializer=exit_with_parent, initargs=(os.getpid(),))
 
     def start(self) -> None:
         """Workers build their policy and env on their first episode (a failure there stops

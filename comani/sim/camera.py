@@ -129,6 +129,70 @@ def depth_and_segmentation(renderer: mujoco.Renderer) -> tuple[np.ndarray, np.nd
     return np.flipud(_metric_depth(depth, renderer._model)), np.flipud(geom_ids)
 
 
+def rgb_and_depth_buffer(renderer: mujoco.Renderer) -> tuple[np.ndarray, np.ndarray]:
+    """RGB and the raw depth buffer of ONE ordinary render (what ``Renderer.render`` draws).
+
+    The depth of an ordinary draw equals the segmentation draw's (:func:`depth_and_segmentation`)
+    wherever no transparent geom is in front of an opaque one (transparent geoms write no depth
+    in an ordinary draw): :func:`transparent_geoms_hidden` says when that holds.
+    """
+    scene, context, rect = renderer._scene, renderer._mjr_context, renderer._rect
+    if renderer._gl_context:
+        renderer._gl_context.make_current()
+    colour = np.empty((rect.height, rect.width, 3), dtype=np.uint8)
+    depth = np.empty((rect.height, rect.width), dtype=np.float32)
+    mujoco.mjr_render(rect, scene, context)
+    mujoco.mjr_readPixels(colour, depth, rect, context)
+    return np.flipud(colour), np.flipud(_metric_depth(depth, renderer._model))
+
+
+def segmentation_pass_depth(renderer: mujoco.Renderer) -> np.ndarray:
+    """Depth (metres) of :func:`depth_and_segmentation`'s draw, without reading the colours."""
+    scene, context, rect = renderer._scene, renderer._mjr_context, renderer._rect
+    flags = scene.flags.copy()
+    scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = True
+    scene.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = True
+    try:
+        if renderer._gl_context:
+            renderer._gl_context.make_current()
+        depth = np.empty((rect.height, rect.width), dtype=np.float32)
+        mujoco.mjr_render(rect, scene, context)
+        mujoco.mjr_readPixels(None, depth, rect, context)
+    finally:
+        np.copyto(scene.flags, flags)
+    return np.flipud(_metric_depth(depth, renderer._model))
+
+
+def transparent_geoms_hidden(renderer: mujoco.Renderer, model: mujoco.MjModel,
+                             data: mujoco.MjData, camera: CameraModel,
+                             depth: np.ndarray) -> bool:
+    """Whether every transparent geom of the scene is surely behind the opaque surfaces in
+    ``depth`` (metres, image rows; background inf), so an ordinary draw's depth is the
+    segmentation draw's. Conservative: a bounding sphere against the depth in its pixel box."""
+    scene = renderer._scene
+    for geom in scene.geoms[: scene.ngeom]:
+        if geom.rgba[3] >= 1.0:
+            continue
+        if geom.objtype != mujoco.mjtObj.mjOBJ_GEOM or model.geom_rbound[geom.objid] <= 0:
+            return False  # a decoration or an unbounded plane: no sphere to test
+        radius = float(model.geom_rbound[geom.objid])
+        x, y, z = camera.world_to_camera(data.geom_xpos[geom.objid][None])[0]
+        if z + radius <= 0:
+            continue  # behind the camera
+        if z - radius <= 1e-6:
+            return False
+        u, v = camera.project(np.array([[x, y, z]]))[0]
+        # pixels the sphere can reach from its centre's projection (bounds the off-axis ellipse)
+        focal = max(camera.intrinsics[0, 0], camera.intrinsics[1, 1])
+        reach = focal * radius * (1 + (abs(x) + abs(y)) / z) / (z - radius) + 2
+        rows = slice(max(0, int(v - reach)), min(camera.height, int(np.ceil(v + reach)) + 1))
+        cols = slice(max(0, int(u - reach)), min(camera.width, int(np.ceil(u + reach)) + 1))
+        box = depth[rows, cols]
+        if box.size and not np.all(box < (z - radius) * (1 - 1e-3)):
+            return False
+    return True
+
+
 class FrameSource(Protocol):
     """What perception renders its frames with (:class:`Cameras`, or a test's stand-in)."""
 
@@ -191,9 +255,16 @@ class Cameras:
         return self._renderers[size]
 
     def render(self, images: frozenset[str], width: int | None = None,
-               height: int | None = None, camera: str = DEFAULT_CAMERA) -> RenderedFrame:
+               height: int | None = None, camera: str = DEFAULT_CAMERA, *,
+               fewest_draws: bool = False) -> RenderedFrame:
         """Render the requested images (``rgb``, ``depth``, ``segmentation``) from one scene
-        update of the model camera ``camera`` (:data:`CAMERA_ALIASES` maps the short names)."""
+        update of the model camera ``camera`` (:data:`CAMERA_ALIASES` maps the short names).
+
+        ``fewest_draws`` (``comani dataset add-obs``) gives the same arrays with less work: depth
+        read from the RGB draw where that is exact (:func:`transparent_geoms_hidden`), and no
+        segmentation unless it is asked for. By default a frame also carries the segmentation
+        of a depth request, as the evaluator's callers have always had it.
+        """
         global _OPTION
         if _OPTION is None:
             _OPTION = visible_geoms_option()
@@ -204,11 +275,21 @@ class Cameras:
             return frame
         renderer = self.renderer(model.width, model.height)
         renderer.update_scene(self.data, camera=camera, scene_option=_OPTION)
-        if "rgb" in images:
+        far = self.model.stat.extent * self.model.vis.map.zfar
+        depth_only = fewest_draws and "segmentation" not in images
+        if "rgb" in images and depth_only and "depth" in images:
+            frame.rgb, depth = rgb_and_depth_buffer(renderer)
+            depth[depth >= 0.999 * far] = np.inf
+            if transparent_geoms_hidden(renderer, self.model, self.data, model, depth):
+                frame.depth = depth
+        elif "rgb" in images:
             frame.rgb = renderer.render().copy()
-        if images & {"depth", "segmentation"}:
+        if depth_only and "depth" in images and frame.depth is None:
+            depth = segmentation_pass_depth(renderer)
+            depth[depth >= 0.999 * far] = np.inf
+            frame.depth = depth
+        elif not depth_only and images & {"depth", "segmentation"}:
             depth, geom_ids = depth_and_segmentation(renderer)
-            far = self.model.stat.extent * self.model.vis.map.zfar
             depth[depth >= 0.999 * far] = np.inf
             frame.depth = depth
             seg = np.zeros(geom_ids.shape, dtype=np.int32)
