@@ -137,6 +137,8 @@ def test_time_limit_checkpoints_before_the_deadline_and_resumes(tmp_path: Path,
     assert first.stopped_for_time and first.step == 1
     assert load_checkpoint(first.checkpoint)["step"] == 1
     assert "time limit reached at step 1 of 50: rerun the same command" in capsys.readouterr().err
+    # a run stopped for time logs its last step (a GPU job's metrics.jsonl is never empty)
+    assert json.loads((tmp_path / "metrics.jsonl").read_text().splitlines()[-1])["step"] == 1
     rest = train_loop(_Recorder(), _Points(), cfg, tmp_path, policy="t", config={},
                       dataset_hash="h", deadline=time.monotonic() + 3600)
     assert not rest.stopped_for_time and rest.step == 50

@@ -430,7 +430,10 @@ def train_loop(
             step += 1
             window_loss += loss.item()
             window_steps += 1
-            if step % cfg.log_every == 0 or step == cfg.steps:
+            now = time.monotonic()
+            out_of_time = deadline is not None and step < cfg.steps and (
+                now + (now - run_start) / (step - first_step) + 2 * save_seconds > deadline)
+            if step % cfg.log_every == 0 or step == cfg.steps or out_of_time:  # a last line
                 elapsed = time.perf_counter() - window_start
                 record = {"step": step, "loss": window_loss / window_steps,
                           "lr": scheduler.get_last_lr()[0], "grad_norm": float(grad_norm),
@@ -443,9 +446,6 @@ def train_loop(
                             rate=f"{record['steps_per_s']:.2f} step/s")
                 window_loss, window_start, window_steps = 0.0, time.perf_counter(), 0
             bar.advance(1)
-            now = time.monotonic()
-            out_of_time = deadline is not None and step < cfg.steps and (
-                now + (now - run_start) / (step - first_step) + 2 * save_seconds > deadline)
             if step % cfg.save_every == 0 or step == cfg.steps or out_of_time:
                 save_start = time.monotonic()
                 last_path = save(step)
