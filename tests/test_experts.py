@@ -253,6 +253,33 @@ def test_seq_expert_tables_gate_on_the_ordered_prefix(tmp_path) -> None:
     assert gate_rate(atomic) == 0.96
 
 
+def test_merged_tables_pool_further_initial_states_by_trials(tmp_path) -> None:
+    """--merge: a task's 10 + 20 initial states make one row of 30, its rates weighted by
+    trials; a task only in the table stays; a run that is not the next inits is refused."""
+    from comani.experts.check import merge_rows, read_rows, write_tables
+
+    def row(task: int, trials: int, acsr: float, inits: str | None, failure: str = "") -> dict:
+        r = {"suite": "mod", "paper_index": task, "code_id": task, "split": "id",
+             "instruction": "Put it there.", "trials": trials, "sr": acsr, "acsr": acsr,
+             "mean_steps": 100.0, "seconds_per_episode": 5.0, "top_failure": failure}
+        return r if inits is None else {**r, "inits": inits}
+
+    csv_path, _ = write_tables([row(0, 30, 1.0, None), row(10, 10, 1.0, None)], "mod", "Mod",
+                               tmp_path, "python -m x")
+    earlier = read_rows(csv_path)
+    merged = merge_rows(earlier, [row(10, 20, 0.9, "10-29", "dropped")])
+    assert [(r["paper_index"], r["trials"], r["inits"]) for r in merged] == [
+        (0, 30, "0-29"), (10, 30, "0-29")]
+    assert merged[1]["acsr"] == pytest.approx((10 * 1.0 + 20 * 0.9) / 30, abs=1e-4)
+    assert merged[1]["top_failure"] == "dropped" and merged[0]["top_failure"] == ""
+    _, md = write_tables(merged, "mod", "Mod", tmp_path, "python -m x")
+    assert "| 10 | 10 | id | Put it there. | 30 | 93.3 | 93.3 |" in md.read_text()
+    with pytest.raises(ValueError, match="--first-init 10"):
+        merge_rows(earlier, [row(10, 20, 1.0, "5-24")])
+    rerun = merge_rows(earlier, [row(10, 30, 0.8, "0-29")])  # the same inits again: replaced
+    assert (rerun[1]["trials"], rerun[1]["acsr"]) == (30, 0.8)
+
+
 def test_margins_report_the_worst_expert_value_per_rule() -> None:
     from comani.experts.margins import margin_rows, to_markdown
 

@@ -3,12 +3,14 @@
     python -m comani.experts.check --suite mod --trials 30
     python -m comani.experts.check --suite act --trials 30 --tasks 4,5,6,9
     python -m comani.experts.check --suite seq --trials 20 --switch ss
+    python -m comani.experts.check --suite mod --tasks 10-17 --first-init 10 --trials 20 --merge
 
 Writes ``<out>/<name>.csv`` and ``<out>/<name>.md`` (paper index and code ID per row, the
 command that made them, and the most common failure reason per task; ``<name>`` is the suite, or
 ``seq-es`` / ``seq-ss``), and ``<out>/<name>.verdicts.jsonl``: every judged subtask's measured
 values, from which ``python -m comani.experts.margins`` tabulates the distributions that justify
-the checkers' thresholds (docs/checkers.md).
+the checkers' thresholds (docs/checkers.md). ``--merge`` pools the run into the tables already
+there instead of replacing them (further initial states of a task, or tasks not yet in them).
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import re
 import shlex
 import sys
 import time
@@ -35,10 +38,12 @@ TARGET_RATE = 0.95
 
 def measure(suite: Suite, task_list: str | None, trials: int, first_init: int = 0,
             on_row: Callable[[list[dict[str, object]]], None] | None = None,
-            switch: str = "es", verdicts: Path | None = None) -> list[dict[str, object]]:
+            switch: str = "es", verdicts: Path | None = None, append: bool = False
+            ) -> list[dict[str, object]]:
     """Run the expert ``trials`` times per task; one summary row per task. ``on_row`` gets the
     rows so far after every task (so a long run leaves a usable partial table); ``verdicts``, if
-    given, gets one JSON line per judged subtask (its verdict with the measured values)."""
+    given, gets one JSON line per judged subtask (its verdict with the measured values),
+    appended to what it holds if ``append``."""
     from comani.evaluation import run_episode
     from comani.experts import make_policy
     from comani.sim import make_env
@@ -51,7 +56,7 @@ def measure(suite: Suite, task_list: str | None, trials: int, first_init: int = 
                TimeElapsedColumn())
     if verdicts is not None:
         verdicts.parent.mkdir(parents=True, exist_ok=True)
-    log = verdicts.open("w") if verdicts is not None else None
+    log = verdicts.open("a" if append else "w") if verdicts is not None else None
     try:
         with Progress(*columns) as progress:
             bar = progress.add_task(suite.title, total=len(tasks) * trials)
@@ -81,6 +86,7 @@ def measure(suite: Suite, task_list: str | None, trials: int, first_init: int = 
                     "suite": suite.value, "paper_index": task.paper_index.value,
                     "code_id": task.code_id.value, "split": task.split.value,
                     "instruction": task.instruction, "trials": trials,
+                    "inits": f"{first_init}-{first_init + trials - 1}",
                     "sr": round(sr / trials, 4), "acsr": round(acsr / trials, 4),
                 }
                 if task.is_sequence:
@@ -115,6 +121,80 @@ def gate_rate(row: dict[str, object]) -> float:
     return float(row["acsr"])  # type: ignore[arg-type]
 
 
+#: Row values that are per-episode rates or means, pooled by trials when rows are merged.
+_POOLED = ("sr", "acsr", "sr1_prefix", "sr2_prefix", "sr3_prefix", "pr", "mean_steps",
+           "seconds_per_episode")
+
+
+def _init_range(row: dict[str, object]) -> tuple[int, int]:
+    """A row's initial states (first, last); rows written before the column existed began at 0."""
+    trials = int(str(row["trials"]))
+    first, _, last = str(row.get("inits") or f"0-{trials - 1}").partition("-")
+    return int(first), int(last)
+
+
+def merge_rows(old: list[dict[str, object]], new: list[dict[str, object]]
+               ) -> list[dict[str, object]]:
+    """Pool ``new`` into ``old``: a task in both, measured on the next initial states, gets one
+    row with the trials summed and the rates and means weighted by trials (its most common
+    failure is the one of the part with more failed episodes); re-measured from the same first
+    initial state, the new row replaces the old; other tasks are added, in task order.
+    Overlapping or non-adjacent initial states are refused (they would count an episode twice
+    or leave a gap)."""
+    by_task = {int(str(r["paper_index"])): {**r, "inits": "-".join(map(str, _init_range(r)))}
+               for r in old}
+    for row in new:
+        task = int(str(row["paper_index"]))
+        before = by_task.get(task)
+        (a_first, a_last), (b_first, b_last) = _init_range(before or row), _init_range(row)
+        if before is None or b_first == a_first:
+            by_task[task] = dict(row)
+            continue
+        if b_first != a_last + 1:
+            raise ValueError(f"task {task}: the table holds inits {a_first}-{a_last}, the run "
+                             f"{b_first}-{b_last}; merge the next inits (--first-init "
+                             f"{a_last + 1})")
+        n_a, n_b = int(str(before["trials"])), int(str(row["trials"]))
+        merged = {**before, "trials": n_a + n_b, "inits": f"{a_first}-{b_last}"}
+        for key in _POOLED:
+            if key in before and key in row:
+                total = float(str(before[key])) * n_a + float(str(row[key])) * n_b
+                merged[key] = round(total / (n_a + n_b), 4)
+        failed_a = n_a * (1 - gate_rate(before))
+        failed_b = n_b * (1 - gate_rate(row))
+        merged["top_failure"] = before["top_failure"] if failed_a >= failed_b else row[
+            "top_failure"]
+        if failed_a + failed_b < 0.5:
+            merged["top_failure"] = ""
+        by_task[task] = merged
+    return [by_task[t] for t in sorted(by_task)]
+
+
+def read_rows(csv_path: Path) -> list[dict[str, object]]:
+    """The rows of a table written by :func:`write_tables` (numbers as numbers)."""
+    def value(text: str) -> object:
+        for kind in (int, float):
+            try:
+                return kind(text)
+            except ValueError:
+                pass
+        return text
+    with csv_path.open(newline="") as handle:
+        return [{k: (v if k in ("instruction", "top_failure", "inits", "switch", "split",
+                                "suite") else value(v)) for k, v in row.items()}
+                for row in csv.DictReader(handle)]
+
+
+def _drop_verdicts(path: Path, tasks: set[int], inits: range) -> None:
+    """Remove the verdicts of the episodes a merged run measures again (a replaced row's)."""
+    if not path.exists():
+        return
+    kept = [line for line in path.read_text().splitlines(keepends=True)
+            if not (json.loads(line)["paper_index"] in tasks
+                    and json.loads(line)["init"] in inits)]
+    path.write_text("".join(kept))
+
+
 def _short(reason: str) -> str:
     """A failure reason without its measured numbers, so equal causes count together."""
     return reason.split(" (")[0][:120]
@@ -125,7 +205,8 @@ def write_tables(rows: list[dict[str, object]], name: str, title: str, out_dir: 
     out_dir.mkdir(parents=True, exist_ok=True)
     csv_path, md_path = out_dir / f"{name}.csv", out_dir / f"{name}.md"
     with csv_path.open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer = csv.DictWriter(handle, fieldnames=list(dict.fromkeys(k for r in rows
+                                                                     for k in r)))
         writer.writeheader()
         writer.writerows(rows)
     sequence = "sr3_prefix" in rows[0]
@@ -174,6 +255,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--switch", choices=("es", "ss"), default="es",
                         help="subtask switching for seq (environment- or self-switching)")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    parser.add_argument("--merge", action="store_true",
+                        help="pool into the tables in --out (next initial states, more "
+                             "tasks; a task re-run from the same first init is replaced)")
     args = parser.parse_args(argv)
     suite = Suite.parse(args.suite)
     trials = args.trials or (20 if suite is Suite.SEQ else 30)
@@ -183,10 +267,25 @@ def main(argv: list[str] | None = None) -> None:
     title = f"{suite.title} ({args.switch.upper()})" if suite is Suite.SEQ else suite.title
     command = "python -m comani.experts.check " + shlex.join(argv if argv is not None
                                                               else sys.argv[1:])
-    rows = measure(suite, args.tasks, trials, args.first_init,
-                   on_row=lambda so_far: write_tables(so_far, name, title, args.out, command),
-                   switch=args.switch, verdicts=args.out / f"{name}.verdicts.jsonl")
-    for path in write_tables(rows, name, title, args.out, command):
+    earlier: list[dict[str, object]] = []
+    if args.merge:
+        csv_path = args.out / f"{name}.csv"
+        if not csv_path.exists():
+            parser.error(f"--merge: no {csv_path} to merge into; run without --merge first")
+        earlier = read_rows(csv_path)
+        _drop_verdicts(args.out / f"{name}.verdicts.jsonl",
+                       {t.paper_index.value for t in parse_task_list(args.tasks, suite)},
+                       range(args.first_init, args.first_init + trials))
+        made_by = re.search(r"Made by `(.*?)`", (args.out / f"{name}.md").read_text())
+        command = f"{made_by.group(1) if made_by else 'an earlier run'} + {command}"
+
+    def write(so_far: list[dict[str, object]]) -> tuple[Path, Path]:
+        return write_tables(merge_rows(earlier, so_far), name, title, args.out, command)
+
+    rows = measure(suite, args.tasks, trials, args.first_init, on_row=write,
+                   switch=args.switch, verdicts=args.out / f"{name}.verdicts.jsonl",
+                   append=args.merge)
+    for path in write(rows):
         print(f"wrote {path}")
 
 
