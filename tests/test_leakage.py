@@ -132,6 +132,21 @@ class _DemoDataset(torch.utils.data.Dataset):
         return {"x": torch.ones(1)}
 
 
+def test_a_dataset_inside_the_checkout_is_recorded_relative_to_it(tmp_path: Path,
+                                                                 monkeypatch) -> None:
+    """A shipped checkpoint names its data as ``datasets/mod.hdf5``, not the trainer's absolute
+    path (records name checkpoints the same way); the hash still identifies the file."""
+    from comani.evaluation import records
+
+    monkeypatch.setattr(records, "REPO_ROOT", tmp_path.resolve())
+    mod = write_synthetic_dataset(tmp_path / "datasets" / "mod.hdf5",
+                                  parse_task_list("6", Suite.MOD), demos_per_task=2, length=6)
+    provenance = dataset_provenance(_DemoDataset(mod))
+    assert provenance is not None
+    assert provenance["datasets"] == [{"path": "datasets/mod.hdf5",
+                                       "sha256": records.sha256_of(mod)}]
+
+
 def test_every_checkpoint_records_its_training_tasks_and_data_hashes(tmp_path: Path) -> None:
     from comani.evaluation.records import sha256_of
 
@@ -143,7 +158,7 @@ def test_every_checkpoint_records_its_training_tasks_and_data_hashes(tmp_path: P
     provenance = load_checkpoint(first.checkpoint)["provenance"]
     assert [(t["suite"], t["paper_index"]) for t in provenance["trained_tasks"]] == [
         ("mod", 6), ("mod", 7)]
-    assert provenance["datasets"] == [{"path": str(mod), "sha256": sha256_of(mod)}]
+    assert provenance["datasets"] == [{"path": str(mod.resolve()), "sha256": sha256_of(mod)}]
     assert checkpoint_provenance(tmp_path / "a") == provenance  # a run directory: its latest
     act = write_synthetic_dataset(tmp_path / "act.hdf5", parse_task_list("1", Suite.ACT),
                                   demos_per_task=2, length=6)

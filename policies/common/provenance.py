@@ -13,6 +13,7 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from comani.evaluation.records import portable_path
 from comani.provenance import (  # noqa: F401  (re-exported: older imports)
     SIDECAR_SUFFIX,
     UNTRAINED_POLICIES,
@@ -42,6 +43,9 @@ def dataset_provenance(dataset: Any, init_from: Mapping[str, Any] | None = None
     sources = getattr(dataset, "source_datasets", None)
     datasets = (sources() if callable(sources) else
                 [{"path": str(p), "sha256": sha256_of(p)} for p in paths])
+    # relative to the checkout, as records name checkpoints: a shipped model must not carry
+    # the trainer's home directory, and the hash identifies the file anyway
+    datasets = [{**d, "path": portable_path(d["path"])} for d in datasets]
     own = {"trained_tasks": trained_tasks_from_demos(demos), "datasets": datasets}
     if init_from is None:
         return own
