@@ -14,6 +14,7 @@ method packages.
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -30,6 +31,21 @@ from comani.tasks.leakage import (
 )
 
 SIDECAR_SUFFIX = ".provenance.json"
+
+#: The checkout (records and provenance name files inside it relative to it).
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def portable_path(path: str | os.PathLike[str] | None) -> str | None:
+    """A checkpoint or dataset path as records and provenance store it: relative to the
+    checkout when inside it (so a shipped file does not name the trainer's home)."""
+    if path is None:
+        return None
+    resolved = Path(path).resolve()
+    try:
+        return resolved.relative_to(REPO_ROOT).as_posix()
+    except ValueError:
+        return str(resolved)
 
 
 def sha256_of(path: str | Path) -> str | None:

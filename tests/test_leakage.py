@@ -136,7 +136,7 @@ def test_a_dataset_inside_the_checkout_is_recorded_relative_to_it(tmp_path: Path
                                                                  monkeypatch) -> None:
     """A shipped checkpoint names its data as ``datasets/mod.hdf5``, not the trainer's absolute
     path (records name checkpoints the same way); the hash still identifies the file."""
-    from comani.evaluation import records
+    from comani import provenance as records
 
     monkeypatch.setattr(records, "REPO_ROOT", tmp_path.resolve())
     mod = write_synthetic_dataset(tmp_path / "datasets" / "mod.hdf5",

@@ -51,6 +51,8 @@ from comani.episode_records import DiskFullError as DiskFullError
 from comani.episode_records import EpisodeWriter as EpisodeWriter
 from comani.episode_records import RecordsCorruptError as RecordsCorruptError
 from comani.errors import CoManiFileNotFoundError
+from comani.provenance import REPO_ROOT as REPO_ROOT
+from comani.provenance import portable_path as portable_path
 from comani.run_dir import LOCK_FILE as LOCK_FILE
 from comani.run_dir import (
     RunDirConflictError,
@@ -65,7 +67,6 @@ from comani.sim.perception_spec import DEFAULT_SPEC
 
 REPLAYS_DIR = "replays"
 #: Where relative checkpoint paths in records start from: the checkout holding this package.
-REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 class RunConflictError(RunDirConflictError):
@@ -182,17 +183,6 @@ def identity_differences(before: Mapping[str, Any], now: Mapping[str, Any]) -> l
 def _plain(value: Any) -> Any:
     """JSON's view of a value (tuples are lists), so run.json and live configs compare equal."""
     return json.loads(json.dumps(value, default=json_default))
-
-
-def portable_path(path: str | os.PathLike[str] | None) -> str | None:
-    """A checkpoint path as records store it: relative to the checkout when inside it."""
-    if path is None:
-        return None
-    resolved = Path(path).resolve()
-    try:
-        return resolved.relative_to(REPO_ROOT).as_posix()
-    except ValueError:
-        return str(resolved)
 
 
 def sha256_of(path: str | os.PathLike[str] | None) -> str | None:

@@ -13,12 +13,12 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from comani.evaluation.records import portable_path
 from comani.provenance import (  # noqa: F401  (re-exported: older imports)
     SIDECAR_SUFFIX,
     UNTRAINED_POLICIES,
     checkpoint_provenance,
     guard,
+    portable_path,
     provenance_summary,
     record_fields,
     sha256_of,
