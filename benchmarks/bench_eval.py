@@ -8,12 +8,16 @@ Three measurements in one run, on the same scene:
   ``bench_sim.py``, whose ``best_of`` this reuses);
 * **policy latency** per ``infer`` call (median and 95th percentile);
 * **episodes/min** of the real evaluation runner (``comani evaluate``'s code path, one worker),
-  plus the set-up time (scene build, policy load) that a run pays once per worker.
+  plus the set-up time (scene build, policy load) that a run pays once per worker;
+* with ``--envs-per-worker 1,4,8``: episodes/min of one worker stepping N environments and
+  asking the policy once per batch (``comani evaluate --envs-per-worker N``), side by side,
+  the same episodes at each N, timed from the first episode to the last record (set-up apart).
 
 Results go to ``benchmarks/results/bench_eval-<suite>-<policy>-<time>.json`` with the machine's
 CPU count, so numbers from different machines are not compared by accident.
 
     python benchmarks/bench_eval.py --suite mod --policy scripted     # or: comani bench
+    python benchmarks/bench_eval.py --policy graphpoint --device cuda --envs-per-worker 1,4,8
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -123,8 +128,14 @@ def time_pipeline(env: Any, policy: Any, calls: int) -> dict[str, float]:
 
 
 def time_episodes(suite: str, policy: str, checkpoint: str | None, variant: str | None,
-                  episodes: int, max_steps: int | None, fake: bool) -> dict[str, float]:
-    """Episodes/min through the evaluation runner itself (records, checkers and all)."""
+                  episodes: int, max_steps: int | None, fake: bool, envs_per_worker: int = 1
+                  ) -> dict[str, float]:
+    """Episodes/min through the evaluation runner itself (records, checkers and all).
+
+    ``episodes_per_min`` divides by the episodes' own wall times (one env: they do not
+    overlap); ``run_episodes_per_min`` by the time from the first episode's start to the last
+    record, which is what N interleaved environments are compared by.
+    """
     from comani.evaluation import fakes
     from comani.evaluation.records import EPISODES_FILE, read_episodes
     from comani.evaluation.request import EvaluationRequest
@@ -136,8 +147,9 @@ def time_episodes(suite: str, policy: str, checkpoint: str | None, variant: str 
         request = EvaluationRequest(
             policy, suite, tasks="0", trials=episodes, out_dir=out_dir, checkpoint=checkpoint,
             variant=variant, max_steps=max_steps, env_factory=fakes.make_env if fake else None,
-            episode_fn=fakes.run_episode if fake else None)
-        evaluate_request(request, progress=NoProgress)
+            episode_fn=(fakes.run_episode if envs_per_worker == 1 else fakes.play_episode)
+            if fake else None, envs_per_worker=envs_per_worker)
+        summary = evaluate_request(request, progress=NoProgress)
         total = time.perf_counter() - start
         records = read_episodes(Path(out_dir) / EPISODES_FILE)
     in_episodes = sum(r["wall_time"] for r in records)
@@ -145,13 +157,37 @@ def time_episodes(suite: str, policy: str, checkpoint: str | None, variant: str 
     return {"episodes": len(records), "episodes_per_min": 60.0 * len(records) / in_episodes,
             "episode_steps_per_s": steps / in_episodes, "mean_episode_steps": steps / len(records),
             "setup_s": total - in_episodes,
+            "run_episodes_per_min": 60.0 * len(records) / max(summary.play_s, 1e-9),
+            "run_setup_s": summary.setup_s,
             "success_rate": sum(bool(r["result"]["success"]) for r in records) / len(records)}
+
+
+def time_batched(suite: str, policy: str, checkpoint: str | None, variant: str | None,
+                 episodes: int, max_steps: int | None, fake: bool, envs: Sequence[int]
+                 ) -> list[dict[str, Any]]:
+    """Episodes/min at each ``--envs-per-worker`` N in ``envs``, the same episodes each time
+    (at least max(N) of them, so every environment has one)."""
+    count = max(episodes, *envs)
+    rows = []
+    for n in envs:
+        measured = time_episodes(suite, policy, checkpoint, variant, count, max_steps, fake,
+                                 envs_per_worker=n)
+        rows.append({"envs_per_worker": n, "episodes": measured["episodes"],
+                     "episodes_per_min": measured["run_episodes_per_min"],
+                     "setup_s": measured["run_setup_s"],
+                     "success_rate": measured["success_rate"]})
+    base = rows[0]["episodes_per_min"]
+    for row in rows:
+        row["speedup_vs_first"] = row["episodes_per_min"] / base
+    return rows
 
 
 def run_bench(suite: str = "mod", policy: str = "scripted", checkpoint: str | None = None,
               variant: str | None = None, episodes: int = 2, steps: int = 200, calls: int = 50,
-              max_steps: int | None = None, fake: bool = False) -> dict[str, Any]:
-    """All three measurements; returns the JSON-able result."""
+              max_steps: int | None = None, fake: bool = False,
+              envs_per_worker: Sequence[int] = ()) -> dict[str, Any]:
+    """All three measurements (and, for ``envs_per_worker``, batched episodes/min at each N);
+    returns the JSON-able result."""
     from policies.registry import make_policy
 
     if fake:
@@ -180,6 +216,8 @@ def run_bench(suite: str = "mod", policy: str = "scripted", checkpoint: str | No
     finally:
         env.close()
     running = time_episodes(suite, policy, checkpoint, variant, episodes, max_steps, fake)
+    batched = {"batched": time_batched(suite, policy, checkpoint, variant, episodes, max_steps,
+                                       fake, envs_per_worker)} if envs_per_worker else {}
     return {
         "benchmark": "bench_eval",
         "comani_version": __version__,
@@ -192,7 +230,7 @@ def run_bench(suite: str = "mod", policy: str = "scripted", checkpoint: str | No
         "fake_env": fake,
         "task": {"paper_index": task.paper_index.value, "code_id": task.code_id.value},
         "env_and_policy_setup_s": setup_s,
-        **stepping, **latency, **running,
+        **stepping, **latency, **running, **batched,
     }
 
 
@@ -237,6 +275,41 @@ def print_table(result: dict[str, Any]) -> None:
         if value is not None or not key.startswith(("perception", "pipeline")):
             table.add_row(label, "n/a" if value is None else fmt.format(value))
     Console().print(table)
+    if result.get("batched"):
+        Console().print(batched_table(result))
+
+
+def batched_table(result: dict[str, Any]) -> Any:
+    """``--envs-per-worker``: one column per N, side by side."""
+    from rich.table import Table
+
+    rows = result["batched"]
+    table = Table(title=f"one worker, N environments, one policy call per batch "
+                        f"({rows[0]['episodes']} episodes at each N)", title_justify="left")
+    table.add_column("envs per worker")
+    for row in rows:
+        table.add_column(str(row["envs_per_worker"]), justify="right")
+    table.add_row("episodes/min", *(f"{r['episodes_per_min']:.1f}" for r in rows))
+    table.add_row("vs the first N", *(f"{r['speedup_vs_first']:.2f}x" for r in rows))
+    table.add_row("set-up (policy, N envs)", *(f"{r['setup_s']:.1f} s" for r in rows))
+    table.add_row("success rate", *(f"{100 * r['success_rate']:.0f}%" for r in rows))
+    return table
+
+
+def parse_envs(text: str | None) -> list[int]:
+    """``--envs-per-worker 1,4,8`` -> [1, 4, 8] (each at least 1)."""
+    if not text:
+        return []
+    try:
+        values = [int(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        values = []
+    if not values or min(values) < 1:
+        from comani.errors import CoManiValueError
+
+        raise CoManiValueError(f"--envs-per-worker takes counts of at least 1, comma-separated "
+                               f"(e.g. 1,4,8), got {text!r}")
+    return values
 
 
 if __name__ == "__main__":
@@ -252,8 +325,14 @@ if __name__ == "__main__":
     parser.add_argument("--calls", type=int, default=50)
     parser.add_argument("--max-steps", type=int)
     parser.add_argument("--fake", action="store_true")
+    parser.add_argument("--envs-per-worker", help="e.g. 1,4,8: batched episodes/min at each N")
+    parser.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto")
     args = parser.parse_args()
+    from policies.common.runtime import DEVICE_ENV, resolve_device
+
+    os.environ[DEVICE_ENV] = resolve_device(args.device)  # as `comani bench --device` does
     bench_result = run_bench(args.suite, args.policy, args.checkpoint, args.variant,
-                             args.episodes, args.steps, args.calls, args.max_steps, args.fake)
+                             args.episodes, args.steps, args.calls, args.max_steps, args.fake,
+                             parse_envs(args.envs_per_worker))
     print_table(bench_result)
     print(f"wrote {write_result(bench_result)}")

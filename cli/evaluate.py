@@ -64,6 +64,15 @@ def evaluate(
     workers: Annotated[
         int, typer.Option("--workers", "-w", help="Parallel workers (one env each).")
     ] = 1,
+    envs_per_worker: Annotated[
+        int,
+        typer.Option(
+            "--envs-per-worker",
+            help="Environments each worker steps, asking the policy once per batch "
+            "(infer_batch where the policy has it, else infer per env); records are those of "
+            "1. For GPU policies. Not part of the run's identity.",
+        ),
+    ] = 1,
     backend: Annotated[
         str, typer.Option("--backend", help="local (worker processes) or ray.")
     ] = "local",
@@ -170,7 +179,7 @@ def evaluate(
         variant=variant, record=record, seed=seed, max_steps=max_steps, image_size=image_size,
         policy_kwargs=parse_policy_args(policy_arg or []), env_factory=env_factory,
         episode_fn=episode_fn, allow_leakage=allow_leakage, policy_timeout=policy_timeout,
-        perception=perception, isolate=isolate)
+        perception=perception, isolate=isolate, envs_per_worker=envs_per_worker)
     summary = evaluate_request(
         request, progress=rich_progress(evaluate_columns) if progress else NoProgress)
     console = Console()
@@ -346,6 +355,14 @@ def bench(
             "--batch-size", min=1, help="With --train-steps: batch size (default: each config's)."
         ),
     ] = None,
+    envs_per_worker: Annotated[
+        str | None,
+        typer.Option(
+            "--envs-per-worker",
+            help="Also episodes/min of one worker stepping N environments with one policy "
+            "call per batch, at each N given (e.g. 1,4,8), side by side.",
+        ),
+    ] = None,
     device: Annotated[str, typer.Option("--device", help=DEVICE_HELP)] = "cpu",
 ) -> None:
     """Episodes/min, env steps/s versus raw MuJoCo, and policy latency per call."""
@@ -360,9 +377,10 @@ def bench(
              *(["--threads", str(threads)] if threads else [])])
         return
     bench_eval = _load_benchmark("bench_eval")
+    envs = bench_eval.parse_envs(envs_per_worker)
     result = bench_eval.run_bench(suite=suite, policy=policy, checkpoint=checkpoint,
                                   variant=variant, episodes=episodes, steps=steps, calls=calls,
-                                  max_steps=max_steps, fake=fake)
+                                  max_steps=max_steps, fake=fake, envs_per_worker=envs)
     bench_eval.print_table(result)
     typer.echo(f"wrote {bench_eval.write_result(result, out)}")
 

@@ -45,11 +45,31 @@ the same attribute (:func:`declared_point_mode`).
 
 Actions are 7-vectors: absolute TCP target position (3, world), absolute orientation as an
 axis-angle vector (3, world), and the gripper command in [-1, 1] (+1 closes).
+
+**Batched policies** (optional; ``comani evaluate --envs-per-worker N``). A worker then steps N
+environments, each playing its own episode, and asks the policy for all of them at once. A
+policy that can answer a batch in one forward pass implements :class:`BatchPolicy`, keeping
+one state per environment index ``env`` in ``range(N)``::
+
+    policy.set_seed_env(env, seed)                  # optional, as set_seed: per episode
+    policy.reset_env(env, instruction, graph)       # env's episode starts a (sub)task
+    outs = policy.infer_batch([obs_a, obs_b], [0, 2])   # one output per observation, in order
+
+``infer_batch`` gets the observations of the environments waiting for a chunk (every busy one:
+an environment whose episode ended takes the worker's next episode, or idles when none is
+left) with their indices, and returns one ``infer``-shaped output per observation. Its answer
+for an environment must be what ``infer`` would answer after the same ``reset``/``set_seed``
+calls on that environment alone: randomness comes from per-environment generators seeded by
+``set_seed_env`` (the global RNGs are per episode only for per-environment calls, see below).
+An exception from ``infer_batch`` fails every episode of that batch, as one from ``infer``
+fails its episode. A policy without ``infer_batch`` needs nothing: the worker builds one
+instance per environment and calls ``infer`` on each (so every policy works batched, with
+no speed-up), running each call with its episode's own state of the global RNGs.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -89,6 +109,31 @@ class Policy(Protocol):
 
     def infer(self, obs: Mapping[str, Any]) -> dict[str, Any]:
         """Return ``{"actions": (H, 7) array}`` and optionally ``"progress"`` in [0, 1]."""
+
+
+@runtime_checkable
+class BatchPolicy(Policy, Protocol):
+    """A policy that answers several environments in one call (``--envs-per-worker``); it keeps
+    one state per environment index. Optional, not part of the check: ``set_seed_env``."""
+
+    def reset_env(self, env: int, instruction: str, graph: Subtask) -> None:
+        """Environment ``env``'s episode starts a new (sub)task (``reset`` for that env)."""
+
+    def infer_batch(self, observations: Sequence[Mapping[str, Any]], envs: Sequence[int]
+                    ) -> list[dict[str, Any]]:
+        """One ``infer`` output per observation; ``envs[i]`` is the env ``observations[i]``
+        comes from."""
+
+
+def batch_interface_problem(policy: Any) -> str | None:
+    """Why ``policy``, which has ``infer_batch``, cannot be run batched (None: it can)."""
+    if not callable(getattr(policy, "reset_env", None)):
+        return "has infer_batch but no reset_env(env, instruction, graph)"
+    if callable(getattr(policy, "set_seed", None)) and not callable(
+            getattr(policy, "set_seed_env", None)):
+        return ("has infer_batch and set_seed but no set_seed_env(env, seed), so its "
+                "environments could not be seeded per episode")
+    return None
 
 
 class PointModeError(CoManiError, ValueError):

@@ -267,6 +267,37 @@ def test_frozen_policy_acts_like_the_eager_one(data: Path, variant: str | None) 
             assert got["progress"] == pytest.approx(want["progress"], abs=1e-5)
     assert len(frozen._frozen) == 2 and not eager._frozen  # one encoder + one flow graph
 
+def test_infer_batch_answers_each_env_as_infer_alone(data: Path) -> None:
+    """One stacked forward for several environments (--envs-per-worker) gives each the chunk
+    and progress a policy of its own would, history, start reference and seed included,
+    over partial batches and a task without a target."""
+    from policies.graphpoint import GraphPointPolicy
+
+    model = _model(data)
+    torch.manual_seed(0)
+    with torch.no_grad():  # off the zero-gate initialisation, so every path shapes the output
+        for param in model.parameters():
+            param.add_(0.05 * torch.randn_like(param))
+    tasks = [suite_tasks("act")[i] for i in (0, 3, 4)]  # put, rotate (no target), sweep
+    batched = GraphPointPolicy(model)
+    alone = [GraphPointPolicy(model) for _ in tasks]
+    for env, (task, single) in enumerate(zip(tasks, alone, strict=True)):
+        single.set_seed(10 + env)
+        single.reset(task.instruction, task.subtasks[0])
+        batched.set_seed_env(env, 10 + env)
+        batched.reset_env(env, task.instruction, task.subtasks[0])
+    for t, envs in enumerate([[0, 1, 2], [0, 2], [1, 2], [0, 1, 2]]):
+        observations = [_obs(data, 2 * env, t) for env in envs]  # demos 0, 2, 4: the 3 tasks
+        got = batched.infer_batch(observations, envs)
+        assert len(got) == len(envs)
+        for env, obs, answer in zip(envs, observations, got, strict=True):
+            want = alone[env].infer(obs)
+            np.testing.assert_allclose(answer["actions"], want["actions"], atol=1e-4)
+            assert answer["progress"] == pytest.approx(want["progress"], abs=1e-5)
+    outputs = [batched.infer_batch([_obs(data, 0, 5)] * 2, [0, 2])[i]["actions"] for i in (0, 1)]
+    assert not np.allclose(outputs[0], outputs[1])  # each env its own state, not a copy
+
+
 def make_policy_from(model: GraphPointModel):
     from policies.graphpoint import GraphPointPolicy
 
@@ -308,10 +339,11 @@ def test_bfloat16_encoder_keeps_the_memory_close_and_the_weights_untouched(data:
         policy.reset(task.instruction, task.subtasks[0])
         actions = policy.infer(_obs(data))["actions"]
         assert actions.shape == (10, 7) and np.isfinite(actions).all()
-    geo = model.normalize_points(model.geometry(exact._window()))
+    env = exact._env(0)  # the plain interface's environment
+    geo = model.normalize_points(model.geometry(exact._window([env])))
     has_target = torch.tensor([True])
-    memory, ok = exact._encode(geo, has_target)
-    memory_bf16, ok_bf16 = fast._encode(geo, has_target)
+    memory, ok = exact._encode(geo, env.lang, has_target)
+    memory_bf16, ok_bf16 = fast._encode(geo, env.lang, has_target)
     assert memory_bf16.dtype == torch.float32 and torch.equal(ok, ok_bf16)
     error = (memory_bf16 - memory).norm() / memory.norm()
     assert 0 < error < 0.05  # rounded (so it did run in bf16), but close

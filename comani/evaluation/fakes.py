@@ -5,6 +5,8 @@ and they show the smallest thing that satisfies each contract. The physics is on
 moves a capped distance towards the commanded position; an episode succeeds when the TCP ends
 within ``SUCCESS_RADIUS`` of the patient. Scenes are a pure function of the initial state
 index; the ``noisy`` policy draws from NumPy's global RNG, which the runner seeds per episode.
+The ``uneven`` policy also says when it is done, so episodes end after different numbers of
+steps (what a batched worker must cope with); :class:`FakeBatchPolicy` adds ``infer_batch``.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ import os
 import random
 import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +24,7 @@ import numpy as np
 
 from comani.errors import CoManiValueError
 from comani.evaluation.errors import InfrastructureError
+from comani.evaluation.stepwise import PolicyCall, Stepwise, drive
 from comani.protocol import PROPRIO_KEYS, PolicyOutputError, validate_output
 from comani.sim.state import Pose, WorldState
 from comani.tasks import SCENE_OBJECTS, Entity, Subtask, Task
@@ -106,7 +109,16 @@ def make_env(suite: str, camera: bool = False, image_size: int = 16, control: st
 def run_episode(env: FakeEnv, policy: Any, task: Task, init_index: int, *, switch: str = "es",
                 seed: int = 0, max_steps: int | None = None, recorder: Any = None
                 ) -> dict[str, Any]:
-    """The fake env's rollout: like the real one, a bad policy answer fails the episode.
+    """The fake env's rollout: :func:`play_episode` with every call answered by ``policy``."""
+    return drive(play_episode(env, policy, task, init_index, switch=switch, seed=seed,
+                              max_steps=max_steps, recorder=recorder), policy)
+
+
+def play_episode(env: FakeEnv, policy: Any, task: Task, init_index: int, *, switch: str = "es",
+                 seed: int = 0, max_steps: int | None = None, recorder: Any = None
+                 ) -> Stepwise[dict[str, Any]]:
+    """The fake env's rollout, stepwise (comani.evaluation.stepwise): like the real one, a bad
+    policy answer fails the episode, and it ends early once the policy reports progress 1.
 
     A policy that *raises* is not caught here on purpose, so tests also exercise the runner's
     own safety net for rollouts that let exceptions escape.
@@ -117,16 +129,20 @@ def run_episode(env: FakeEnv, policy: Any, task: Task, init_index: int, *, switc
     steps, error = 0, None
     subtask = task.subtasks[0]
     patient = env.objects.get(subtask.patient, np.zeros(3))
-    policy.reset(subtask.instruction, subtask)
+    if callable(getattr(policy, "set_seed", None)):
+        yield PolicyCall("set_seed", (seed,))
+    yield PolicyCall("reset", (subtask.instruction, subtask))
     try:
         if recorder is not None:
             recorder.log_step(0, obs, env.world_state(), None)
         for steps in range(1, (max_steps or DEFAULT_STEPS) + 1):
-            out = policy.infer(obs)
-            actions, _ = validate_output(out)
+            out = yield PolicyCall("infer", (obs,))
+            actions, progress = validate_output(out)
             obs, info = env.step(actions[0])
             if recorder is not None:
                 recorder.log_step(steps, obs, info["world"], out)
+            if progress is not None and progress >= 1.0:  # the policy says it is done
+                break
     except PolicyOutputError as exc:
         error = f"PolicyOutputError: {exc}"
     finally:
@@ -160,7 +176,9 @@ class FakePolicy:
     """Heads for the patient's position; ``variant`` selects a failure mode for tests:
     ``raise``/``nan``/``shape``/``exit`` (policy faults), ``lost`` (a lost server while
     :data:`SERVER_DOWN`), ``hang`` (init 1 never answers: ``--policy-timeout``), ``chaos``
-    (random lost servers, hangs and worker deaths, odds from :data:`CHAOS_ENV`; the soak).
+    (random lost servers, hangs and worker deaths, odds from :data:`CHAOS_ENV`; the soak),
+    ``noisy`` (draws from NumPy's global RNG), ``uneven`` (noisy, and reports progress 1 on the
+    step that reaches the patient, so episodes differ in length).
     """
 
     observation_keys: frozenset[str] = frozenset()
@@ -189,16 +207,26 @@ class FakePolicy:
                 raise RuntimeError("fake policy fault on this scene")
         if self.variant == "slow":  # gives a test time to kill the run mid-way
             time.sleep(0.01)
-        names = list(np.asarray(obs["object_names"]))
-        goal = np.asarray(obs["object_poses"])[names.index(self.patient.value), :3]
-        action = np.concatenate([goal, np.zeros(3), [1.0]])
-        if self.variant == "noisy":
-            action[:3] += np.random.normal(0.0, 0.004, size=3)
         if self.variant == "nan":
-            action[0] = np.nan
+            return {"actions": np.full((1, 7), np.nan)}
         if self.variant == "shape":
-            return {"actions": action[:5]}
-        return {"actions": action[None], "progress": 0.5}
+            return {"actions": np.zeros(5)}
+        noise = np.random.normal if self.variant in ("noisy", "uneven") else None
+        return self._head_for(obs, self.patient, noise, done=self.variant == "uneven")
+
+    @staticmethod
+    def _head_for(obs: Mapping[str, Any], patient: Entity | None,
+                  noise: Callable[..., np.ndarray] | None, done: bool = False) -> dict[str, Any]:
+        """One action towards ``patient`` (plus ``noise(0, 0.004, size=3)``); with ``done``,
+        progress 1 once this step reaches it."""
+        assert patient is not None, "call reset(instruction, graph) before infer()"
+        names = list(np.asarray(obs["object_names"]))
+        goal = np.asarray(obs["object_poses"])[names.index(patient.value), :3]
+        action = np.concatenate([goal, np.zeros(3), [1.0]])
+        if noise is not None:
+            action[:3] += noise(0.0, 0.004, size=3)
+        reached = float(np.linalg.norm(action[:3] - np.asarray(obs["eef_pos"]))) <= MAX_MOVE
+        return {"actions": action[None], "progress": 1.0 if done and reached else 0.5}
 
 
     @staticmethod
@@ -209,6 +237,57 @@ class FakePolicy:
             if np.allclose(rng.uniform(-0.3, 0.3, size=3), np.asarray(obs["object_poses"])[0, :3]):
                 return index
         return -1
+
+
+#: The size of every ``FakeBatchPolicy.infer_batch`` call in this process (tests read it).
+BATCH_SIZES: list[int] = []
+
+
+class FakeBatchPolicy(FakePolicy):
+    """The ``uneven`` policy with the batched protocol (comani.protocol.BatchPolicy): per-env
+    patient and noise generator, seeded per episode, one ``infer_batch`` for many envs.
+
+    Its noise comes from its own per-env generators, never the global RNG, as a batched
+    policy's must; ``reset``/``infer``/``set_seed`` are env 0's, so an unbatched run plays the
+    same episodes.
+    """
+
+    def __init__(self, hang: bool = False) -> None:
+        super().__init__("uneven")
+        self.hang = hang  # a batch holding init 1 never answers (--policy-timeout)
+        self._patients: dict[int, Entity] = {}
+        self._noise: dict[int, np.random.Generator] = {}
+
+    def set_seed(self, seed: int) -> None:
+        self.set_seed_env(0, seed)
+
+    def reset(self, instruction: str, graph: Subtask) -> None:
+        self.reset_env(0, instruction, graph)
+
+    def infer(self, obs: Mapping[str, Any]) -> dict[str, Any]:
+        return self.infer_batch([obs], [0])[0]
+
+    def set_seed_env(self, env: int, seed: int) -> None:
+        self._noise[env] = np.random.default_rng(seed)
+
+    def reset_env(self, env: int, instruction: str, graph: Subtask) -> None:
+        self._patients[env] = graph.patient
+        self._noise.setdefault(env, np.random.default_rng(0))  # until set_seed_env seeds it
+
+    def infer_batch(self, observations: Sequence[Mapping[str, Any]], envs: Sequence[int]
+                    ) -> list[dict[str, Any]]:
+        BATCH_SIZES.append(len(envs))
+        if self.hang and any(self._init_index(obs) == 1 for obs in observations):
+            time.sleep(30)
+        return [self._head_for(obs, self._patients[env], self._noise[env].normal, done=True)
+                for obs, env in zip(observations, envs, strict=True)]
+
+
+def make_batch_policy(checkpoint: str | None = None, variant: str | None = None,
+                      **kwargs: Any) -> FakeBatchPolicy:
+    """Factory of :class:`FakeBatchPolicy` (by import path, like a user's batched policy);
+    ``variant="hang"`` makes a batch holding init 1 hang."""
+    return FakeBatchPolicy(hang=variant == "hang")
 
 
 def _chaos(obs: Mapping[str, Any]) -> None:

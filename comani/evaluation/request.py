@@ -14,12 +14,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from comani.evaluation.batch import check_batchable
 from comani.evaluation.isolation import ISOLATE_MODES, IsolationError, probe_policy, should_isolate
 from comani.evaluation.records import RunConfig, portable_path, sha256_of
 from comani.evaluation.rollout import Switch
 from comani.evaluation.worker import (
     DEFAULT_ENV_FACTORY,
     DEFAULT_EPISODE_FN,
+    DEFAULT_STEPWISE_EPISODE_FN,
     EvaluationError,
     WorkerConfig,
 )
@@ -80,6 +82,9 @@ class EvaluationRequest:
     #: ``--isolate``: run the policy in a process of its own (auto: unless it is CoMani's own).
     #: Not part of the identity: it changes where the policy runs, never a result.
     isolate: str = "auto"
+    #: ``--envs-per-worker``: environments each worker steps, one policy call per batch
+    #: (comani.evaluation.batch). Not part of the identity: the records are the same.
+    envs_per_worker: int = 1
 
     def __post_init__(self) -> None:
         if self.image_size < 1:
@@ -100,6 +105,9 @@ class EvaluationRequest:
         if self.isolate not in ISOLATE_MODES:
             raise EvaluationError(f"unknown --isolate {self.isolate!r}; choose one of: "
                                   f"{', '.join(ISOLATE_MODES)}")
+        if self.envs_per_worker != 1:  # what a batched worker cannot do, named now
+            check_batchable(self.envs_per_worker, self.isolated,
+                            self.episode_fn or DEFAULT_STEPWISE_EPISODE_FN, self.policy)
         object.__setattr__(self, "policy_kwargs", dict(self.policy_kwargs or {}))
 
     @property
@@ -179,6 +187,8 @@ class EvaluationRequest:
             variant=self.variant, policy_kwargs=dict(config.policy_kwargs), record=self.record,
             max_steps=self.max_steps, seed=self.seed, image_size=self.image_size,
             env_factory=self.env_factory or DEFAULT_ENV_FACTORY,
-            episode_fn=self.episode_fn or DEFAULT_EPISODE_FN,
+            episode_fn=self.episode_fn or (DEFAULT_EPISODE_FN if self.envs_per_worker == 1
+                                           else DEFAULT_STEPWISE_EPISODE_FN),
             policy_timeout_s=self.policy_timeout, perception=config.perception,
-            point_mode=config.point_mode, isolated=self.isolated)
+            point_mode=config.point_mode, isolated=self.isolated,
+            envs_per_worker=self.envs_per_worker)

@@ -16,12 +16,17 @@ On a transition the gripper is opened and lifted by a few scripted steps, the ne
 entities and language are selected (``env.set_subtask`` and ``policy.reset``), and the policy's
 history is reset. Atomic tasks stop early once their goal has held ``GOAL_HOLD_STEPS`` steps (with
 SS, also when the policy declares itself done), else at the step budget.
+
+The loop is written stepwise (:func:`play_episode` yields each policy call; see
+:mod:`comani.evaluation.stepwise`): :func:`run_episode` answers them with the policy itself, a
+batched worker (``--envs-per-worker``) with one ``infer_batch`` over its environments, and both
+play exactly this code.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping
+from collections.abc import Generator, Mapping
 from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any, Protocol
@@ -31,6 +36,7 @@ import numpy as np
 from comani.checkers import THRESHOLDS, CompletionSummary, CompletionTracker, EpisodeVerdict, judge
 from comani.errors import CoManiValueError
 from comani.evaluation.errors import InfrastructureError
+from comani.evaluation.stepwise import PolicyCall, Stepwise, drive
 from comani.experts.motion import release_and_lift
 from comani.protocol import PROPRIO_KEYS, Policy, PolicyOutputError, validate_output
 from comani.sim.state import WorldState
@@ -229,9 +235,10 @@ class _Episode:
         return self.tracker.holding_for(index) >= GOAL_HOLD_STEPS
 
 
-def _run_subtask(episode: _Episode, policy: Policy, index: int, last: bool, switch: Switch,
-                 end_step: int, execute_steps: int | None) -> tuple[str, str | None]:
-    """Drive one subtask until it ends; return (cause, error message or None)."""
+def _run_subtask(episode: _Episode, index: int, last: bool, switch: Switch, end_step: int,
+                 execute_steps: int | None) -> Generator[PolicyCall, Any, tuple[str, str | None]]:
+    """Drive one subtask until it ends; return (cause, error message or None). Each policy
+    call is yielded (comani.evaluation.stepwise), so the same loop serves batched workers."""
     confident_calls = 0
     delay = int(getattr(getattr(episode.env, "perception", None), "delay_steps", 0) or 0)
     while episode.steps < end_step:
@@ -242,7 +249,7 @@ def _run_subtask(episode: _Episode, policy: Policy, index: int, last: bool, swit
                            **episode.env.observe(episode.policy_keys & TRACKED_POINT_KEYS)}
             episode.recorder.log_step(episode.steps, episode.obs, episode.trajectory[-1], None)
         try:
-            actions, progress = validate_output(policy.infer(episode.obs))
+            actions, progress = validate_output((yield PolicyCall("infer", (episode.obs,))))
         except PolicyOutputError as exc:
             return "error", f"invalid policy output at step {episode.steps}: {exc}"
         except InfrastructureError:  # a lost server or a timeout says nothing of the policy
@@ -275,6 +282,25 @@ def run_episode(env: Any, policy: Policy, task: Task, init_index: int, *,
                 perception: str | None = None, point_mode: str | None = None) -> EpisodeResult:
     """Run ``policy`` on ``task`` from initial state ``init_index`` and judge it.
 
+    This is :func:`play_episode` with every call answered by ``policy`` (the unbatched
+    evaluator, data collection, the expert checks); the arguments are the same.
+    """
+    return drive(play_episode(env, policy, task, init_index, switch=switch, seed=seed,
+                              max_steps=max_steps, recorder=recorder,
+                              execute_steps=execute_steps, perception=perception,
+                              point_mode=point_mode), policy)
+
+
+def play_episode(env: Any, policy: Policy, task: Task, init_index: int, *,
+                 switch: Switch | str = Switch.ES, seed: int = 0, max_steps: int | None = None,
+                 recorder: Recorder | None = None, execute_steps: int | None = None,
+                 perception: str | None = None, point_mode: str | None = None
+                 ) -> Stepwise[EpisodeResult]:
+    """The episode loop, stepwise: it yields each call to the policy (``set_seed``, ``reset``,
+    ``infer``; comani.evaluation.stepwise) instead of making it, so a batched worker can answer
+    the ``infer`` calls of several environments at once. ``policy`` is read for its
+    declarations only (``observation_keys``, whether it has ``set_seed``).
+
     ``max_steps`` caps the total steps (default :func:`step_budget`; a sequence's subtasks share
     it); ``execute_steps`` executes only the first actions of each chunk before
     asking again (default: the whole chunk). A policy with ``set_seed(seed)`` is seeded first.
@@ -290,7 +316,7 @@ def run_episode(env: Any, policy: Policy, task: Task, init_index: int, *,
         raise CoManiValueError(f"execute_steps must be >= 1 or None, got {execute_steps}")
     started = time.perf_counter()
     if callable(getattr(policy, "set_seed", None)):
-        policy.set_seed(seed)
+        yield PolicyCall("set_seed", (seed,))
     keys = PROPRIO_KEYS | frozenset(getattr(policy, "observation_keys", ()))
     # Rendering and perception cost ~30 ms a frame: after each control step observe only
     # proprioception, and render what the policy reads when it is asked (once per chunk) --
@@ -316,10 +342,10 @@ def run_episode(env: Any, policy: Policy, task: Task, init_index: int, *,
                 env.set_subtask(subtask)  # perception now grounds the new patient and target
                 episode.obs = env.observe(keys)
                 episode.tracker.start_subtask(index, episode.trajectory[-1])
-            policy.reset(subtask.instruction, subtask)
+            yield PolicyCall("reset", (subtask.instruction, subtask))
             last = index == len(task.subtasks) - 1
-            cause, error = _run_subtask(episode, policy, index, last, switch,
-                                        total_budget, execute_steps)
+            cause, error = yield from _run_subtask(episode, index, last, switch, total_budget,
+                                                   execute_steps)
             if cause == "progress" or (cause == "goal" and not last):
                 for act in release_and_lift(episode.obs, TRANSITION_RELEASE_STEPS,
                                             TRANSITION_LIFT_STEPS, TRANSITION_LIFT_HEIGHT):

@@ -116,6 +116,10 @@ class RunSummary:
     not_evaluated_reasons: dict[str, str] = field(default_factory=dict)
     #: The record that counts for each planned episode.
     effective: dict[EpisodeKey, Any] = field(default_factory=dict, repr=False)
+    #: Seconds the backend took to start (in-process workers build their policy and envs
+    #: then; pool processes on their first episode) and to play the episodes after that.
+    setup_s: float = 0.0
+    play_s: float = 0.0
 
     @property
     def success_rate(self) -> float:
@@ -175,10 +179,12 @@ def evaluate_request(request: EvaluationRequest, *,
     from comani.provenance import guard
 
     training = guard(request.policy, checkpoint_path, chosen, request.allow_leakage)
-    check_backend_options(request.backend, request.workers, request.ray_address)
+    check_backend_options(request.backend, request.workers, request.ray_address,
+                          request.envs_per_worker)
     if request.uses_simulator:  # its scene files bound the number of trials
         check_initial_states(config.suite, config.trials)
     out = request.run_dir()
+    worker_config = request.worker_config(config, checkpoint_path, out)
     plan = plan_episodes(chosen, config.trials, request.switch, request.seed)
     summary, todo = _resume_state(out, config, plan)
     if not todo:  # nothing to write: no lock, so a finished run may sit in a read-only place
@@ -187,7 +193,6 @@ def evaluate_request(request: EvaluationRequest, *,
     with run_lock(out):
         summary, todo = _resume_state(out, config, plan)  # as it is now that we hold the lock
         if todo:
-            worker_config = request.worker_config(config, checkpoint_path, out)
             runner = make_backend(request.backend, worker_config, request.workers,
                                   request.ray_address)
             try:
@@ -219,9 +224,11 @@ def _play(runner: Any, out: Path, config: RunConfig, todo: list[EpisodeSpec],
           training: Mapping[str, Any] | None) -> None:
     """Play ``todo`` and append each record as it arrives; run.json goes with the first one,
     so a start that fails (a bad checkpoint, a policy that cannot be built) binds nothing."""
+    begun = time.perf_counter()
     runner.start()
     resumed = f" ({summary.skipped} done before)" if summary.skipped else ""
     start = time.perf_counter()
+    summary.setup_s = start - begun
     with EpisodeWriter(out / EPISODES_FILE) as writer, \
             progress_bar(progress, len(todo), f"episodes{resumed}", rate="-- ep/min",
                          sr=_success_rate(summary)) as bar:
@@ -232,7 +239,8 @@ def _play(runner: Any, out: Path, config: RunConfig, todo: list[EpisodeSpec],
             writer.append(record_line)
             summary.ran += 1
             summary.add(_key(spec), record_line)
-            per_minute = 60.0 * summary.ran / max(time.perf_counter() - start, 1e-9)
+            summary.play_s = time.perf_counter() - start
+            per_minute = 60.0 * summary.ran / max(summary.play_s, 1e-9)
             bar.advance(1, rate=f"{per_minute:.1f} ep/min", sr=_success_rate(summary))
 
 

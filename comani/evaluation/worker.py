@@ -3,7 +3,9 @@
 The same class runs in-process (``--workers 1``), in each spawned process of the local pool and
 inside each Ray actor, so every backend plays an episode through exactly the same code. The env
 (and its renderer) is created lazily inside the worker, never in the parent: MuJoCo/EGL contexts
-do not survive pickling or forking.
+do not survive pickling or forking. With ``--envs-per-worker N`` a batched worker
+(comani.evaluation.batch) holds N of these, one per env, and plays their episodes through
+:meth:`EpisodeWorker.play`, the stepwise form of :meth:`EpisodeWorker.run`.
 """
 
 from __future__ import annotations
@@ -21,12 +23,15 @@ from comani.errors import CoManiError
 from comani.evaluation.errors import InfrastructureError, PolicyTimeoutError
 from comani.evaluation.records import ERROR_STATUS, REPLAYS_DIR, DiskFullError
 from comani.evaluation.seeding import seed_everything
+from comani.evaluation.stepwise import Stepwise, is_stepwise, plain, relay
 from comani.importing import load_target
 from comani.protocol import PROPRIO_KEYS, Policy, declared_point_mode
 from comani.tasks import CodeId, Suite, Task, get_task
 
 DEFAULT_ENV_FACTORY = "comani.sim:make_env"
 DEFAULT_EPISODE_FN = "comani.evaluation.rollout:run_episode"
+#: The same loop written stepwise, which ``--envs-per-worker`` > 1 needs (comani.evaluation.batch).
+DEFAULT_STEPWISE_EPISODE_FN = "comani.evaluation.rollout:play_episode"
 #: Observation keys a recorded episode adds to the policy's own (frames, entity points, and the
 #: camera pose that puts the points in the world frame). Points cost a depth + segmentation
 #: render per step, which only recorded runs pay.
@@ -83,17 +88,85 @@ class WorkerConfig:
     #: Build and run the policy in a process of its own (``--isolate``, decided by the request):
     #: it then cannot reach the simulator, the checkers or the records (isolation.py).
     isolated: bool = False
+    #: ``--envs-per-worker``: environments one worker steps, asking the policy once per batch
+    #: (comani.evaluation.batch); 1 is the plain :class:`EpisodeWorker`.
+    envs_per_worker: int = 1
+
+
+def build_policy(config: WorkerConfig) -> Any:
+    """The policy ``config`` names, built and checked (in a child process when isolated); a
+    policy that cannot be built, or is no policy, is an :class:`EvaluationError`."""
+    from comani.policy_registry import make_policy
+
+    try:
+        if config.isolated:
+            from comani.evaluation.isolation import start_isolated_policy
+
+            policy = start_isolated_policy(config.policy, checkpoint=config.checkpoint,
+                                           variant=config.variant,
+                                           policy_kwargs=config.policy_kwargs)
+        else:
+            policy = make_policy(config.policy, checkpoint=config.checkpoint,
+                                 variant=config.variant, **dict(config.policy_kwargs))
+    except (Exception, SystemExit) as exc:
+        raise EvaluationError(f"could not build policy {config.policy!r}: "
+                              f"{type(exc).__name__}: {exc}") from None
+    if not isinstance(policy, Policy):
+        raise EvaluationError(
+            f"policy {config.policy!r} built a {type(policy).__name__}, which is not a "
+            "policy: it needs observation_keys, reset(instruction, graph) and infer(obs)")
+    built_mode = declared_point_mode(policy)
+    if built_mode != config.point_mode:
+        raise EvaluationError(f"policy {config.policy!r} declares point_mode {built_mode!r} "
+                              f"but its factory {config.point_mode!r}; declare the same "
+                              "on both (comani.protocol)")
+    return policy
+
+
+@dataclass
+class _Started:
+    """An episode under way in a worker: what its outcome is assembled from."""
+
+    spec: EpisodeSpec
+    task: Task
+    replay: Any
+    start: float
 
 
 class EpisodeWorker:
-    """Holds one policy and one env, reused across all the episodes this worker plays."""
+    """Holds one policy and one env, reused across all the episodes this worker plays.
 
-    def __init__(self, config: WorkerConfig) -> None:
+    ``policy_source`` (default: build the policy ``config`` names) gives the policy whenever one
+    is needed, at the start and again after a hung call abandoned the previous one; a batched
+    worker hands each of its envs a view of one shared batched policy this way.
+    """
+
+    def __init__(self, config: WorkerConfig,
+                 policy_source: Callable[[], Any] | None = None) -> None:
         self.config = config
-        self._policy: _GuardedPolicy | None = None
+        self._policy_source = policy_source
+        self._policy: GuardedPolicy | None = None
         self._player: Any = None  # the guarded policy, observing extra keys when recording
         self._env: Any = None
         self._episode_fn: Callable[..., Any] | None = None
+        self._play_fn: Callable[..., Any] | None = None  # the same, when written stepwise
+
+    @property
+    def has_policy(self) -> bool:
+        """False after a hung call made this worker abandon its policy (until the next setup)."""
+        return self._policy is not None
+
+    @property
+    def player(self) -> Any:
+        """The policy as episodes see it: guarded (timeouts, faults), observing replay keys."""
+        self.setup()
+        return self._player
+
+    def note_fault(self, fault: BaseException | None) -> None:
+        """A call made for this worker's episode elsewhere (a batch) failed with the policy's
+        own ``fault``: the episode fails rather than being counted an error."""
+        assert self._policy is not None
+        self._policy.last_fault = fault
 
     def setup(self) -> None:
         """Build the policy and the env now: a bad option fails here, before any episode."""
@@ -103,32 +176,9 @@ class EpisodeWorker:
             self._build_env()
 
     def _build_policy(self) -> None:
-        from comani.policy_registry import make_policy
-
         config = self.config
-        try:
-            if config.isolated:
-                from comani.evaluation.isolation import start_isolated_policy
-
-                policy = start_isolated_policy(config.policy, checkpoint=config.checkpoint,
-                                               variant=config.variant,
-                                               policy_kwargs=config.policy_kwargs)
-            else:
-                policy = make_policy(config.policy, checkpoint=config.checkpoint,
-                                     variant=config.variant, **dict(config.policy_kwargs))
-        except (Exception, SystemExit) as exc:
-            raise EvaluationError(f"could not build policy {config.policy!r}: "
-                                  f"{type(exc).__name__}: {exc}") from None
-        if not isinstance(policy, Policy):
-            raise EvaluationError(
-                f"policy {config.policy!r} built a {type(policy).__name__}, which is not a "
-                "policy: it needs observation_keys, reset(instruction, graph) and infer(obs)")
-        built_mode = declared_point_mode(policy)
-        if built_mode != config.point_mode:
-            raise EvaluationError(f"policy {config.policy!r} declares point_mode {built_mode!r} "
-                                  f"but its factory {config.point_mode!r}; declare the same "
-                                  "on both (comani.protocol)")
-        self._policy = _GuardedPolicy(policy, config.policy_timeout_s)
+        policy = self._policy_source() if self._policy_source else build_policy(config)
+        self._policy = GuardedPolicy(policy, config.policy_timeout_s)
         self._player = (_Observing(self._policy, REPLAY_KEYS) if config.record != "none"
                         else self._policy)
 
@@ -137,7 +187,7 @@ class EpisodeWorker:
         keys = frozenset(getattr(self._player, "observation_keys", ()))
         try:
             # which observations each step carries is the rollout's to decide (run_episode)
-            self._env = _callable(config.env_factory)(
+            self._env = resolve_callable(config.env_factory)(
                 config.suite, image_size=config.image_size,
                 control=getattr(self._player, "control", "absolute"), seed=config.seed)
         except Exception as exc:
@@ -148,35 +198,68 @@ class EpisodeWorker:
         except ValueError as exc:
             raise EvaluationError(f"policy {config.policy!r} asks for observations the env "
                                   f"cannot give: {exc}") from None
-        self._episode_fn = _callable(config.episode_fn)
+        episode_fn = resolve_callable(config.episode_fn)
+        self._episode_fn = plain(episode_fn)
+        self._play_fn = episode_fn if is_stepwise(episode_fn) else None
 
     def run(self, spec: EpisodeSpec) -> dict[str, Any]:
         """Play one episode. A policy fault fails the episode (a result); anything that keeps
         it from being evaluated makes an error outcome, which a rerun plays again."""
-        self.setup()
+        started = self._begin(spec)
         assert self._policy is not None and self._episode_fn is not None
+        try:
+            if self.config.isolated:  # the child's RNGs and set_seed, as ours are seeded here
+                self._policy.call("set_seed", self._policy.seed_process, spec.seed)
+            result = _as_dict(self._episode_fn(self._env, self._player, started.task,
+                                               spec.init_index, **self._episode_kwargs(started)))
+        except Exception as exc:
+            return self._finish(started, None, exc)
+        return self._finish(started, result, None)
+
+    def play(self, spec: EpisodeSpec) -> Stepwise[dict[str, Any]]:
+        """:meth:`run`, stepwise: the episode's ``infer`` calls are yielded to the caller (a
+        batched worker, which answers those of all its envs at once), its other calls are
+        answered by this worker's policy. Needs a stepwise episode function, in-process."""
+        started = self._begin(spec)
+        assert self._play_fn is not None and not self.config.isolated
+        try:
+            episode = self._play_fn(self._env, self._player, started.task, spec.init_index,
+                                    **self._episode_kwargs(started))
+            result = _as_dict((yield from relay(episode, self._player)))
+        except Exception as exc:
+            return self._finish(started, None, exc)
+        return self._finish(started, result, None)
+
+    def _begin(self, spec: EpisodeSpec) -> _Started:
+        """Set up for ``spec``: its replay, the global RNGs seeded, the fault memory cleared."""
+        self.setup()
+        assert self._policy is not None
         task = spec.task
         replay = self._replay_for(spec, task)
         seed_everything(spec.seed)
         self._policy.last_fault = None
-        start = time.perf_counter()
+        return _Started(spec, task, replay, time.perf_counter())
+
+    def _episode_kwargs(self, started: _Started) -> dict[str, Any]:
+        """The episode function's keywords (only the settings it must know are passed)."""
+        config, spec = self.config, started.spec
+        return dict(switch=spec.switch, seed=spec.seed, max_steps=config.max_steps,
+                    recorder=started.replay.recorder if started.replay else None,
+                    **({} if config.perception == "oracle"
+                       else {"perception": config.perception}),
+                    **({} if config.point_mode == "sample"
+                       else {"point_mode": config.point_mode}))
+
+    def _finish(self, started: _Started, result: dict[str, Any] | None,
+                exc: Exception | None) -> dict[str, Any]:
+        """The outcome of an episode that returned ``result`` or raised ``exc`` (call it in the
+        ``except`` block, where ``exc`` still has its traceback)."""
+        assert self._policy is not None
         error: str | None = None
         failure: BaseException | None = None
-        try:
-            if self.config.isolated:  # the child's RNGs and set_seed, as ours are seeded here
-                self._policy.call("set_seed", self._policy.seed_process, spec.seed)
-            result = self._episode_fn(
-                self._env, self._player, task, spec.init_index, switch=spec.switch,
-                seed=spec.seed, max_steps=self.config.max_steps,
-                recorder=replay.recorder if replay else None,
-                **({} if self.config.perception == "oracle"
-                   else {"perception": self.config.perception}),
-                **({} if self.config.point_mode == "sample"
-                   else {"point_mode": self.config.point_mode}))
-            result = result.to_dict() if hasattr(result, "to_dict") else dict(result)
-        except Exception as exc:
+        if exc is not None:
             if self._policy.is_fault(exc):  # the policy's own: a failed episode, a result
-                result = failed_result(task, exc, time.perf_counter() - start)
+                result = failed_result(started.task, exc, time.perf_counter() - started.start)
             elif isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
                 raise DiskFullError(f"no space left on {self.config.out_dir} ({exc}); the "
                                     "episodes recorded before are kept, free some space and "
@@ -188,7 +271,8 @@ class EpisodeWorker:
         # a hung call may still change the policy, a lost process serves no more: a fresh one
         if self._policy.timed_out or (self.config.isolated and self._policy.process_lost):
             self._close_policy()
-        wall_time = time.perf_counter() - start
+        wall_time = time.perf_counter() - started.start
+        replay = started.replay
         kept = replay.finish(bool(result and result.get("success"))) if replay else None
         outcome = {
             "result": result,
@@ -222,6 +306,11 @@ class EpisodeWorker:
             self._policy.close()
         self._policy = self._player = None
 
+    def drop_policy(self) -> None:
+        """Let go of the policy (a batched worker gave up its shared one); the next episode
+        gets a fresh one from the policy source."""
+        self._close_policy()
+
     def close(self) -> None:
         """Close the env (EGL renderers complain at exit otherwise) and the policy's
         connections, if it has any (a remote policy's websocket)."""
@@ -235,7 +324,7 @@ class PolicyFault(RuntimeError):
     """A policy call ended the interpreter's way (``SystemExit``): a fault of the policy."""
 
 
-class _GuardedPolicy:
+class GuardedPolicy:
     """The policy, with each call timed (``--policy-timeout``) and its faults remembered.
 
     Remembering the exception a call raised is what tells a policy's own fault (an episode
@@ -349,7 +438,13 @@ def failed_result(task: Task, exc: BaseException, wall_time: float) -> dict[str,
     }
 
 
-def _callable(target: Callable[..., Any] | str) -> Callable[..., Any]:
+def _as_dict(result: Any) -> dict[str, Any]:
+    """An episode function's result as a record holds it (``EpisodeResult.to_dict``)."""
+    return result.to_dict() if hasattr(result, "to_dict") else dict(result)
+
+
+def resolve_callable(target: Callable[..., Any] | str) -> Callable[..., Any]:
+    """An env factory or episode function given as a callable or as ``"module:function"``."""
     if callable(target):
         return target
     return load_target(target)

@@ -9,7 +9,8 @@ from __future__ import annotations
 import copy
 import warnings
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -67,6 +68,22 @@ def freeze_graph(module: nn.Module, example: tuple[torch.Tensor, ...]) -> torch.
         return torch.jit.optimize_for_inference(torch.jit.freeze(traced))
 
 
+@dataclass
+class _EnvState:
+    """What the policy remembers of one environment's episode (``comani.protocol``'s batched
+    interface keeps one per environment index; the plain interface uses env 0)."""
+
+    seed: int
+    frames: deque[dict[str, np.ndarray]]
+    generator: torch.Generator = field(init=False)
+    task: dict[str, list[Any]] | None = None
+    lang: torch.Tensor | None = None
+    start_reference: torch.Tensor | None = None
+
+    def __post_init__(self) -> None:
+        self.generator = torch.Generator().manual_seed(self.seed)
+
+
 class GraphPointPolicy:
     """Runs a :class:`GraphPointModel` in closed loop: keeps its own ``n_obs_steps``-frame history
     (padded with the first frame after a reset, as training windows are clamped at frame 0)
@@ -74,6 +91,12 @@ class GraphPointPolicy:
 
     One history frame is kept per call, so calls must be ``config.obs_stride`` control steps
     apart (the evaluator's default of executing the whole chunk) to match the training windows.
+
+    Batched (``comani evaluate --envs-per-worker N``; comani.protocol.BatchPolicy): one state
+    (history, language, start reference, flow-noise generator) per environment, and
+    :meth:`infer_batch` stacks the waiting environments' windows into one encoder pass and one
+    flow integration. Each environment draws its own noise, so its answers are those of
+    :meth:`infer` for that environment alone, up to float rounding of the batched kernels.
     """
 
     def __init__(self, model: GraphPointModel, seed: int = 0,
@@ -85,59 +108,80 @@ class GraphPointPolicy:
         self._encoder = model if encoder_dtype == torch.float32 else (
             copy.deepcopy(model).to(encoder_dtype).eval())
         #: Trace-and-freeze the encoder and the flow integration on the first call with each
-        #: input shape; same outputs up to float rounding, far less per-operation overhead.
+        #: input shape (batch size included); same outputs up to float rounding, far less
+        #: per-operation overhead.
         self.freeze = freeze
         self._frozen: dict[tuple[Any, ...], torch.jit.ScriptModule] = {}
         self._encode_graph = _EncodeGraph(self._encoder)
         self._integrate_graph = _IntegrateGraph(model)
-        cfg = model.config
         self.observation_keys = frozenset({"actor_points", "patient_points", "target_points",
                                            "cam_extrinsics"})
-        self._frames: deque[dict[str, np.ndarray]] = deque(maxlen=cfg.n_obs_steps)
-        self._task: dict[str, list[Any]] | None = None
-        self._lang: torch.Tensor | None = None
-        self._start_reference: torch.Tensor | None = None
-        self._generator = torch.Generator().manual_seed(seed)
+        self._envs: dict[int, _EnvState] = {}
 
     @property
     def device(self) -> torch.device:
         return self.model.frame_embed.device
 
+    @property
+    def _frames(self) -> deque[dict[str, np.ndarray]]:
+        """Environment 0's history (the plain interface's)."""
+        return self._env(0).frames
+
+    def _env(self, env: int) -> _EnvState:
+        if env not in self._envs:
+            self._envs[env] = _EnvState(self.seed, deque(maxlen=self.model.config.n_obs_steps))
+        return self._envs[env]
+
     def set_seed(self, seed: int) -> None:
         """Seed the flow noise (the evaluator calls this per episode; reset() re-applies it)."""
-        self.seed = seed
-        self._generator = torch.Generator().manual_seed(seed)
+        self.set_seed_env(0, seed)
+
+    def set_seed_env(self, env: int, seed: int) -> None:
+        """:meth:`set_seed` for environment ``env`` of a batch."""
+        state = self._env(env)
+        state.seed = seed
+        state.generator = torch.Generator().manual_seed(seed)
 
     def reset(self, instruction: str, graph: Subtask) -> None:
-        self._task = {"action": [graph.action.value], "modifier": [graph.modifier.value],
+        self.reset_env(0, instruction, graph)
+
+    def reset_env(self, env: int, instruction: str, graph: Subtask) -> None:
+        """:meth:`reset` for environment ``env`` of a batch."""
+        state = self._env(env)
+        state.task = {"action": [graph.action.value], "modifier": [graph.modifier.value],
                       "instruction": [graph.instruction or instruction],
                       "has_target": [graph.target is not None]}
         with torch.no_grad():
-            self._lang = self.model.language_condition(self._task)
-        self._frames.clear()
-        self._start_reference = None
-        self._generator = torch.Generator().manual_seed(self.seed)
+            state.lang = self.model.language_condition(state.task)
+        state.frames.clear()
+        state.start_reference = None
+        state.generator = torch.Generator().manual_seed(state.seed)
 
-    def _window(self) -> dict[str, torch.Tensor]:
-        frames = [self._frames[0]] * (self._frames.maxlen - len(self._frames)) + list(self._frames)
-        return {k: torch.as_tensor(np.stack([f[k] for f in frames]), device=self.device)[None]
-                for k in frames[0]}
+    def _window(self, states: Sequence[_EnvState]) -> dict[str, torch.Tensor]:
+        """The environments' history windows, stacked: (B, T, ...) per observation key."""
+        windows = []
+        for state in states:
+            frames = state.frames
+            windows.append([frames[0]] * (frames.maxlen - len(frames)) + list(frames))
+        return {k: torch.as_tensor(np.stack([np.stack([f[k] for f in w]) for w in windows]),
+                                   device=self.device)
+                for k in windows[0][0]}
 
-    def _encode(self, geo: Mapping[str, torch.Tensor], has_target: torch.Tensor
-                ) -> tuple[torch.Tensor, torch.Tensor]:
+    def _encode(self, geo: Mapping[str, torch.Tensor], lang: torch.Tensor,
+                has_target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Memory and its mask, computed in the encoder's precision, returned in float32."""
-        assert self._lang is not None
         dtype = self._encoder.frame_embed.dtype
-        args = (*(geo[k].to(dtype) for k in ("actor", "patient", "target")),
-                self._lang.to(dtype), has_target)
+        args = (*(geo[k].to(dtype) for k in ("actor", "patient", "target")), lang.to(dtype),
+                has_target)
         memory, memory_ok = self._run(self._encode_graph, args)
-        return memory.to(self._lang.dtype), memory_ok
+        return memory.to(lang.dtype), memory_ok
 
-    def _sample(self, history: torch.Tensor, memory: torch.Tensor, memory_ok: torch.Tensor
-                ) -> torch.Tensor:
-        assert self._lang is not None
-        z = self.model.noise(history.shape[0], self._generator).to(history.device)
-        return self._run(self._integrate_graph, (z, history, memory, memory_ok, self._lang))
+    def _sample(self, states: Sequence[_EnvState], history: torch.Tensor, memory: torch.Tensor,
+                memory_ok: torch.Tensor, lang: torch.Tensor) -> torch.Tensor:
+        """Integrate the flow from each environment's own noise (its generator, its seed)."""
+        z = torch.cat([self.model.noise(1, state.generator) for state in states])
+        return self._run(self._integrate_graph, (z.to(history.device), history, memory,
+                                                 memory_ok, lang))
 
     def _run(self, graph: nn.Module, args: tuple[torch.Tensor, ...]) -> Any:
         """``graph(*args)``: eagerly, or through its frozen trace for these input shapes."""
@@ -148,37 +192,55 @@ class GraphPointPolicy:
             self._frozen[key] = freeze_graph(graph, args)
         return self._frozen[key](*args)
 
-    @torch.inference_mode()
     def infer(self, obs: Mapping[str, Any]) -> dict[str, Any]:
-        if self._task is None or self._lang is None:
+        return self.infer_batch([obs], [0])[0]
+
+    @torch.inference_mode()
+    def infer_batch(self, observations: Sequence[Mapping[str, Any]], envs: Sequence[int]
+                    ) -> list[dict[str, Any]]:
+        """One chunk per observation (``observations[i]`` from environment ``envs[i]``), from one
+        encoder pass and one flow integration over the stacked windows."""
+        states = [self._env(env) for env in envs]
+        if any(state.task is None or state.lang is None for state in states):
             raise RuntimeError("call reset(instruction, graph) before infer()")
         model, cfg = self.model, self.model.config
         keys = ["actor_points", "patient_points", "target_points"]
         keys += ["eef_pos", "eef_quat"] if cfg.output == "delta" else []
-        missing = [k for k in [*keys, "cam_extrinsics"] if k not in obs]
-        if missing:
-            raise KeyError(f"GraphPoint needs observation keys {missing}; the evaluator must "
-                           "provide policy.observation_keys")
-        self._frames.append({k: np.asarray(obs[k], dtype=np.float32) for k in keys})
-        has_target = torch.tensor([self._task["has_target"][0]], device=self.device)
-        geo = model.geometry(self._window())
+        for obs in observations:
+            missing = [k for k in [*keys, "cam_extrinsics"] if k not in obs]
+            if missing:
+                raise KeyError(f"GraphPoint needs observation keys {missing}; the evaluator "
+                               "must provide policy.observation_keys")
+        for state, obs in zip(states, observations, strict=True):
+            state.frames.append({k: np.asarray(obs[k], dtype=np.float32) for k in keys})
+        flags = [bool(state.task["has_target"][0]) for state in states]  # type: ignore[index]
+        has_target = torch.tensor(flags, device=self.device)
+        lang = torch.cat([state.lang for state in states])  # type: ignore[misc]
+        geo = model.geometry(self._window(states))
         normed = model.normalize_points(geo)
-        memory, memory_ok = self._encode(normed, has_target)
+        memory, memory_ok = self._encode(normed, lang, has_target)
         patient = model.patient_summary(memory)
-        if self._start_reference is None:  # first call after reset = the subtask's first frame
-            self._start_reference = patient
-        reference = model.target_summary(memory) if has_target[0] else self._start_reference
-        progress = torch.sigmoid(model.progress(patient, reference, self._lang))
-        z = self._sample(normed["actor"].flatten(2), memory, memory_ok)
+        for i, state in enumerate(states):
+            if state.start_reference is None:  # first call after reset = the subtask's start
+                state.start_reference = patient[i:i + 1]
+        targets = model.target_summary(memory)
+        reference = torch.cat([targets[i:i + 1] if flag else state.start_reference
+                               for i, (flag, state) in enumerate(zip(flags, states, strict=True))])
+        progress = torch.sigmoid(model.progress(patient, reference, lang))
+        z = self._sample(states, normed["actor"].flatten(2), memory, memory_ok, lang)
         if "target" in model.normalizer:
             z = model.normalizer.unnormalize("target", z)
-        trajectory = z[0].cpu().numpy().astype(np.float64)
-        if cfg.output == "delta":
-            actions = delta_to_action(trajectory, np.asarray(obs["eef_pos"], float),
-                                      quat_to_matrix(np.asarray(obs["eef_quat"], float)))
-        else:
-            keypoints = trajectory[:, :18].reshape(-1, N_KEYPOINTS, 3)
-            keypoints = keypoints + geo["tcp"][0].cpu().numpy()
-            actions = keypoints_to_action(keypoints, trajectory[:, 18],
-                                          np.asarray(obs["cam_extrinsics"], float))
-        return {"actions": actions, "progress": float(progress[0])}
+        trajectories = z.cpu().numpy().astype(np.float64)
+        tcp = geo["tcp"].cpu().numpy()
+        return [{"actions": self._actions(trajectories[i], tcp[i], obs),
+                 "progress": float(progress[i])} for i, obs in enumerate(observations)]
+
+    def _actions(self, trajectory: np.ndarray, tcp: np.ndarray, obs: Mapping[str, Any]
+                 ) -> np.ndarray:
+        """One environment's (H, 7) absolute actions from its decoded trajectory."""
+        if self.model.config.output == "delta":
+            return delta_to_action(trajectory, np.asarray(obs["eef_pos"], float),
+                                   quat_to_matrix(np.asarray(obs["eef_quat"], float)))
+        keypoints = trajectory[:, :18].reshape(-1, N_KEYPOINTS, 3) + tcp
+        return keypoints_to_action(keypoints, trajectory[:, 18],
+                                   np.asarray(obs["cam_extrinsics"], float))
