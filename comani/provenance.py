@@ -14,11 +14,12 @@ method packages.
 from __future__ import annotations
 
 import json
-import os
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
+from comani.paths import REPO_ROOT as REPO_ROOT
+from comani.paths import portable_path as portable_path
 from comani.policy_registry import UNTRAINED_POLICIES
 from comani.tasks import Task
 from comani.tasks.leakage import (
@@ -31,22 +32,6 @@ from comani.tasks.leakage import (
 )
 
 SIDECAR_SUFFIX = ".provenance.json"
-
-#: The checkout (records and provenance name files inside it relative to it).
-REPO_ROOT = Path(__file__).resolve().parents[1]
-
-
-def portable_path(path: str | os.PathLike[str] | None) -> str | None:
-    """A checkpoint or dataset path as records and provenance store it: relative to the
-    checkout when inside it (so a shipped file does not name the trainer's home)."""
-    if path is None:
-        return None
-    resolved = Path(path).resolve()
-    try:
-        return resolved.relative_to(REPO_ROOT).as_posix()
-    except ValueError:
-        return str(resolved)
-
 
 def sha256_of(path: str | Path) -> str | None:
     """The records' content hash, imported when used: ``comani.evaluation`` loads the rollout

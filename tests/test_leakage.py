@@ -136,15 +136,16 @@ def test_a_dataset_inside_the_checkout_is_recorded_relative_to_it(tmp_path: Path
                                                                  monkeypatch) -> None:
     """A shipped checkpoint names its data as ``datasets/mod.hdf5``, not the trainer's absolute
     path (records name checkpoints the same way); the hash still identifies the file."""
-    from comani import provenance as records
+    from comani import paths
+    from comani.provenance import sha256_of
 
-    monkeypatch.setattr(records, "REPO_ROOT", tmp_path.resolve())
+    monkeypatch.setattr(paths, "REPO_ROOT", tmp_path.resolve())
     mod = write_synthetic_dataset(tmp_path / "datasets" / "mod.hdf5",
                                   parse_task_list("6", Suite.MOD), demos_per_task=2, length=6)
     provenance = dataset_provenance(_DemoDataset(mod))
     assert provenance is not None
     assert provenance["datasets"] == [{"path": "datasets/mod.hdf5",
-                                       "sha256": records.sha256_of(mod)}]
+                                       "sha256": sha256_of(mod)}]
 
 
 def test_every_checkpoint_records_its_training_tasks_and_data_hashes(tmp_path: Path) -> None:

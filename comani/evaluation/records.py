@@ -51,8 +51,8 @@ from comani.episode_records import DiskFullError as DiskFullError
 from comani.episode_records import EpisodeWriter as EpisodeWriter
 from comani.episode_records import RecordsCorruptError as RecordsCorruptError
 from comani.errors import CoManiFileNotFoundError
-from comani.provenance import REPO_ROOT as REPO_ROOT
-from comani.provenance import portable_path as portable_path
+from comani.paths import REPO_ROOT as REPO_ROOT
+from comani.paths import portable_path as portable_path
 from comani.run_dir import LOCK_FILE as LOCK_FILE
 from comani.run_dir import (
     RunDirConflictError,
