@@ -10,8 +10,10 @@ from policies.graphpoint import SHIPPED_CHECKPOINT, SHIPPED_CHECKPOINTS, make_po
 
 @pytest.mark.parametrize("suite", ["mod", "act"])
 def test_each_suite_ships_a_small_model_trained_on_its_own_id_tasks_only(suite):
+    """... less the one composition another suite holds out (the project's rule)."""
     from comani.provenance import checkpoint_provenance
     from comani.tasks import suite_tasks
+    from comani.tasks.leakage import ood_elsewhere
 
     path = SHIPPED_CHECKPOINTS[suite]
     assert path.exists(), "rebuild it as docs/graphpoint.md describes"
@@ -19,8 +21,13 @@ def test_each_suite_ships_a_small_model_trained_on_its_own_id_tasks_only(suite):
     policy = make_policy(path)
     assert policy.model.config.name == "small"
     assert not policy.model.training
-    trained = {(t["suite"], t["code_id"]) for t in checkpoint_provenance(path)["trained_tasks"]}
-    assert trained == {(suite, t.code_id.value) for t in suite_tasks(suite, "id")}
+    provenance = checkpoint_provenance(path)
+    trained = {(t["suite"], t["paper_index"]) for t in provenance["trained_tasks"]}
+    # --exclude-ood-anywhere: Mod ID 7 is Act OOD 7, Act ID 1 is Mod OOD 13
+    left_out = {"mod": {7}, "act": {1}}[suite]
+    assert trained == {(suite, t.paper_index.value) for t in suite_tasks(suite, "id")
+                       if t.paper_index.value not in left_out}
+    assert ood_elsewhere(provenance) == []
 
 
 def test_without_a_checkpoint_each_suite_gets_its_own_model_and_seq_the_mod_one():
