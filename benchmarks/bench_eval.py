@@ -4,9 +4,15 @@ Three measurements in one run, on the same scene:
 
 * **env steps/s** and their cost relative to raw physics: one ``env.step`` (a 20 Hz control step)
   against ``n_substeps`` (25) bare ``mujoco.mj_step`` calls from the same saved state, so the
-  ratio is the price of the controller, the world state and the observations (the method of
-  ``bench_sim.py``, whose ``best_of`` this reuses);
-* **policy latency** per ``infer`` call (median and 95th percentile);
+  ratio is the price of the controller, the world state and the proprioceptive observation
+  (the method of ``bench_sim.py``, whose ``best_of`` this reuses). Timed **without rendering**:
+  the env's observation keys are the proprioceptive ones while it runs, whatever the policy
+  observes;
+* **policy latency** per ``infer`` call (median and 95th percentile), and for a policy that
+  observes camera keys the **observation** of one call apart: ``env.observe`` with the
+  policy's keys, split into its **rendering** (the GL draws, counted) and its **perception**
+  (points, crops and copies made from the renders), then the full pipeline (observation +
+  infer);
 * **episodes/min** of the real evaluation runner (``comani evaluate``'s code path, one worker),
   plus the set-up time (scene build, policy load) that a run pays once per worker;
 * with ``--envs-per-worker 1,4,8``: episodes/min of one worker stepping N environments and
@@ -54,13 +60,25 @@ def hold_action(obs: dict[str, Any]) -> np.ndarray:
                            quat_to_rotvec(np.asarray(obs["eef_quat"], float)), [-1.0]])
 
 
-def time_env_steps(env: Any, obs: dict[str, Any], steps: int, rounds: int = 3
+def time_env_steps(env: Any, obs: dict[str, Any], steps: int, rounds: int = 3,
+                   observation_keys: frozenset[str] = PROPRIO_KEYS
                    ) -> dict[str, float | None]:
     """Seconds per env.step and per bare mj_step, from the same saved state.
 
     Same method as ``bench_sim.py`` (its ``best_of``; rounds interleaved so a load change hits
-    both alike; the best round of each), so the two benchmarks' ratios agree.
+    both alike; the best round of each), so the two benchmarks' ratios agree. The steps carry
+    the proprioceptive keys only (no rendering: :func:`time_pipeline` times the observation);
+    ``observation_keys`` are the env's again afterwards.
     """
+    env.set_observation_keys(PROPRIO_KEYS)
+    try:
+        return _time_env_steps(env, obs, steps, rounds)
+    finally:
+        env.set_observation_keys(observation_keys)
+
+
+def _time_env_steps(env: Any, obs: dict[str, Any], steps: int, rounds: int
+                    ) -> dict[str, float | None]:
     from bench_sim import best_of
 
     action = hold_action(obs)
@@ -108,23 +126,56 @@ def time_policy(policy: Any, obs: dict[str, Any], calls: int) -> dict[str, float
             "policy_ms_p95": float(np.percentile(times, 95)), "policy_calls": calls}
 
 
-def time_pipeline(env: Any, policy: Any, calls: int) -> dict[str, float]:
-    """Milliseconds per policy call *including* rendering and perception of the frame it
-    consumes (``env.observe`` with the policy's keys), i.e. what a deployed call costs."""
-    keys = PROPRIO_KEYS | frozenset(getattr(policy, "observation_keys", ()))
-    policy.infer(env.observe(keys))
-    perceive, total = [], []
-    for _ in range(calls):
+class TimedCameras:
+    """Stands in for ``env.cameras`` and adds up the time its ``render`` calls take (and how
+    many of them draw), so an observation's rendering and perception can be told apart."""
+
+    def __init__(self, cameras: Any) -> None:
+        self.cameras = cameras
+        self.seconds = 0.0
+        self.draws = 0
+
+    def render(self, images: frozenset[str], *args: Any, **kwargs: Any) -> Any:
         start = time.perf_counter()
-        obs = env.observe(keys)
-        middle = time.perf_counter()
-        policy.infer(obs)
-        end = time.perf_counter()
-        perceive.append(1e3 * (middle - start))
-        total.append(1e3 * (end - start))
+        try:
+            return self.cameras.render(images, *args, **kwargs)
+        finally:
+            self.seconds += time.perf_counter() - start
+            self.draws += bool(images)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.cameras, name)
+
+
+def time_pipeline(env: Any, policy: Any, calls: int) -> dict[str, float]:
+    """Milliseconds per policy call *including* the observation it consumes (``env.observe``
+    with the policy's keys), i.e. what a deployed call costs, with the observation split into
+    rendering (time inside ``env.cameras.render``) and perception (the rest of it)."""
+    keys = PROPRIO_KEYS | frozenset(getattr(policy, "observation_keys", ()))
+    policy.infer(env.observe(keys))  # warm-up: GL context, renderers, first inference
+    cameras = env.cameras
+    timed = env.cameras = TimedCameras(cameras)
+    observe, render, total = [], [], []
+    try:
+        for _ in range(calls):
+            timed.seconds = 0.0
+            start = time.perf_counter()
+            obs = env.observe(keys)
+            middle = time.perf_counter()
+            policy.infer(obs)
+            end = time.perf_counter()
+            observe.append(1e3 * (middle - start))
+            render.append(1e3 * timed.seconds)
+            total.append(1e3 * (end - start))
+    finally:
+        env.cameras = cameras
     median = statistics.median(total)
-    return {"perception_ms_median": statistics.median(perceive), "pipeline_ms_median": median,
-            "pipeline_hz": 1e3 / median}
+    return {"perception_ms_median": statistics.median(observe),
+            "render_ms_median": statistics.median(render),
+            "points_ms_median": statistics.median(o - r for o, r in zip(observe, render,
+                                                                         strict=True)),
+            "renders_per_observation": timed.draws / calls,
+            "pipeline_ms_median": median, "pipeline_hz": 1e3 / median}
 
 
 def time_episodes(suite: str, policy: str, checkpoint: str | None, variant: str | None,
@@ -204,15 +255,15 @@ def run_bench(suite: str = "mod", policy: str = "scripted", checkpoint: str | No
                                  control=getattr(the_policy, "control", "absolute")))
     setup_s = time.perf_counter() - built
     try:
-        env.set_observation_keys(PROPRIO_KEYS | frozenset(getattr(the_policy, "observation_keys",
-                                                                  ())))
+        keys = PROPRIO_KEYS | frozenset(getattr(the_policy, "observation_keys", ()))
+        env.set_observation_keys(keys)
         obs = env.reset(task, 0)
         the_policy.reset(task.subtasks[0].instruction, task.subtasks[0])
         latency = time_policy(the_policy, obs, calls)
         if needs_camera and not fake:
             latency.update(time_pipeline(env, the_policy, max(calls // 5, 5)))
         obs = env.reset(task, 0)
-        stepping = time_env_steps(env, obs, steps)
+        stepping = time_env_steps(env, obs, steps, observation_keys=keys)
     finally:
         env.close()
     running = time_episodes(suite, policy, checkpoint, variant, episodes, max_steps, fake)
@@ -245,13 +296,16 @@ def write_result(result: dict[str, Any], out_dir: Path = REPO / "benchmarks" / "
 
 
 ROWS = (
-    ("env.step", "env_step_ms", "{:.2f} ms"),
-    ("env steps/s", "env_steps_per_s", "{:.0f}"),
+    ("env.step (no rendering)", "env_step_ms", "{:.2f} ms"),
+    ("env steps/s (no rendering)", "env_steps_per_s", "{:.0f}"),
     ("mj_step", "mj_step_us", "{:.1f} µs"),
     ("env.step / (substeps x mj_step)", "env_step_over_physics", "{:.2f}x"),
     ("policy.infer (median)", "policy_ms_median", "{:.2f} ms"),
     ("policy.infer (p95)", "policy_ms_p95", "{:.2f} ms"),
-    ("perception per call", "perception_ms_median", "{:.1f} ms"),
+    ("observation per call (render + perception)", "perception_ms_median", "{:.1f} ms"),
+    ("  rendering", "render_ms_median", "{:.1f} ms"),
+    ("  GL draws per observation", "renders_per_observation", "{:.1f}"),
+    ("  perception (points from the renders)", "points_ms_median", "{:.1f} ms"),
     ("full pipeline per call", "pipeline_ms_median", "{:.1f} ms"),
     ("full pipeline rate", "pipeline_hz", "{:.1f} Hz"),
     ("episodes/min (1 worker)", "episodes_per_min", "{:.2f}"),
@@ -272,7 +326,8 @@ def print_table(result: dict[str, Any]) -> None:
     table.add_column("value", justify="right")
     for label, key, fmt in ROWS:
         value = result.get(key)
-        if value is not None or not key.startswith(("perception", "pipeline")):
+        if value is not None or not key.startswith(("perception", "pipeline", "render",
+                                                     "points")):
             table.add_row(label, "n/a" if value is None else fmt.format(value))
     Console().print(table)
     if result.get("batched"):

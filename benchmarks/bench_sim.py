@@ -2,9 +2,10 @@
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/bench_sim.py [--suite mod] [--steps 100]
 
-The issue's target: one 20 Hz control step costs at most 2x its raw physics (25 x mj_step at
-2 ms). Raw physics and env steps are timed interleaved from the same saved state, several
-rounds, and the best round of each is reported (the machines are shared and noisy).
+The target (issue 21): one 20 Hz control step costs at most 1.3x its raw physics (25 x mj_step
+at 2 ms). Raw physics and env steps are timed interleaved from the same saved state, several
+rounds, and the best round of each is reported (the machines are shared and noisy). Where the
+step's time goes, and an older revision's step beside this one: ``bench_step.py``.
 """
 
 from __future__ import annotations
@@ -87,7 +88,7 @@ def main() -> None:
         (f"raw physics ({substeps} x mj_step)", f"{raw_step * 1e3:.2f} ms"),
         ("  per mj_step", f"{raw_step / substeps * 1e6:.0f} µs"),
         ("CoMani env.step", f"{env_step * 1e3:.2f} ms"),
-        ("ratio env.step / physics (target <= 2)", f"{env_step / raw_step:.2f}"),
+        ("ratio env.step / physics (target <= 1.3)", f"{env_step / raw_step:.2f}"),
         ("reset (matched state k)", f"{reset_s * 1e3:.2f} ms"),
         ("first render (GL context + textures)", f"{first_render:.2f} s"),
         ("render RGB", f"{rgb_s * 1e3:.1f} ms/frame"),

@@ -365,7 +365,8 @@ def bench(
     ] = None,
     device: Annotated[str, typer.Option("--device", help=DEVICE_HELP)] = "cpu",
 ) -> None:
-    """Episodes/min, env steps/s versus raw MuJoCo, and policy latency per call."""
+    """Episodes/min, env steps/s versus raw MuJoCo (no rendering), policy latency per call and
+    what its observation costs (rendering and perception apart)."""
     resolved = use_device(device)
     if graphpoint_sizes:
         _load_benchmark("bench_policy").main(

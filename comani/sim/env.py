@@ -19,6 +19,7 @@ into points (:class:`comani.sim.perception.Perception`, which never sees the env
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterable
 from typing import Any
 
@@ -48,6 +49,9 @@ from comani.tasks.vocabulary import Entity, Suite
 
 #: Rotation from the controller's grip-site frame to the public TCP frame (+90° about z).
 SITE_TO_TCP = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+_SITE_TO_TCP_T = SITE_TO_TCP.T
+#: ``object_names`` of every observation (rows of ``object_poses``).
+_OBJECT_NAMES = np.array([e.value for e in POSED_ENTITIES])
 #: Home arm posture: the TCP 0.5 m above the table, pointing straight down, with the arm kept
 #: slim in the default camera's view (robosuite's own start pose hides the stove behind it).
 HOME_JOINTS = np.array([0.0, -0.7, 0.0, -2.6, 0.0, 1.9, np.pi / 4])
@@ -63,6 +67,20 @@ CAMERA_KEYS = frozenset(
 _CONTACT_OWNERS = frozenset(
     OWNER_ID[label] for label in (*(e.value for e in POSED_ENTITIES), GRIPPER, TABLE, "robot")
 )
+#: The same as a lookup table by owner id.
+_IS_CONTACT_OWNER = tuple(i in _CONTACT_OWNERS for i in range(len(OWNER_LABELS)))
+_GRIPPER_ID = OWNER_ID[GRIPPER]
+_NO_GEOM_PAIRS = np.zeros((0, 2), dtype=np.int32)
+
+
+@functools.cache
+def _owner_pair(code: int) -> tuple[str, str] | None:
+    """The sorted label pair that a contact between owner ids ``divmod(code, len(OWNER_LABELS))``
+    reports, or None (an owner touching itself, or an owner that is not reported)."""
+    first, second = divmod(code, len(OWNER_LABELS))
+    if first == second or not (_IS_CONTACT_OWNER[first] and _IS_CONTACT_OWNER[second]):
+        return None
+    return tuple(sorted((OWNER_LABELS[first], OWNER_LABELS[second])))
 
 
 class CoManiEnv:
@@ -103,12 +121,13 @@ class CoManiEnv:
             arm_actuators=self.index.arm_actuators, finger_actuators=self.index.finger_actuators,
             home_qpos=self._home_qpos, arm_qpos=self.index.arm_qpos, control=control,
         )
-        mujoco.mj_forward(self.model, self.data)
+        self._forward()
         self.geometry: dict[Entity, EntityGeometry] = _entity_geometry(
             self.model, self.data, self.index
         )
         #: Per geom: 0 = left finger (or its pad), 1 = right finger, -1 = neither.
         self._finger_side = _finger_sides(self.model)
+        self._posed_bodies = np.array([self.index.body[e] for e in POSED_ENTITIES])
 
         self.task: Task | None = None
         self.subtask: Subtask | None = None
@@ -144,7 +163,7 @@ class CoManiEnv:
         self.data.qpos[:] = state[1 : 1 + nq]
         self.data.qvel[:] = state[1 + nq :]
         self.data.act[:] = 0.0
-        mujoco.mj_forward(self.model, self.data)
+        self._forward()
         self._reset_controller()
 
     def _reset_controller(self) -> None:
@@ -195,7 +214,7 @@ class CoManiEnv:
             address = self.index.free_qpos[entity]
             self.data.qpos[address : address + 7] = placement
         self.data.qpos[self.index.knob_qpos] = knob_angle
-        mujoco.mj_forward(self.model, self.data)
+        self._forward()
         self._reset_controller()
         self.step_count = 0
 
@@ -206,7 +225,7 @@ class CoManiEnv:
     def step(self, action: np.ndarray) -> tuple[dict[str, Any], dict[str, Any]]:
         """One 20 Hz control step: ``obs, info`` with ``info["world"]`` the new WorldState."""
         action = np.asarray(action, dtype=float).reshape(-1)
-        if action.shape != (ACTION_DIM,) or not np.all(np.isfinite(action)):
+        if action.shape != (ACTION_DIM,) or not np.isfinite(action).all():
             raise CoManiValueError(f"action must be {ACTION_DIM} finite numbers, got {action!r}")
         self.advance(self._controller_action(action))
         world = self.world_state()
@@ -216,22 +235,43 @@ class CoManiEnv:
     def _controller_action(self, action: np.ndarray) -> np.ndarray:
         """Our action -> robosuite's OSC input (TCP-frame orientation -> grip-site frame)."""
         out = action.copy()
-        out[6] = np.clip(out[6], -1.0, 1.0)
+        out[6] = min(max(float(out[6]), -1.0), 1.0)  # np.clip's value (the action is finite)
         if self.control == "absolute":
-            site_rot = rotvec_to_matrix(action[3:6]) @ SITE_TO_TCP.T
+            site_rot = rotvec_to_matrix(action[3:6]).dot(_SITE_TO_TCP_T)  # the BLAS call of @
             out[3:6] = matrix_to_rotvec(site_rot)
         return out
 
     def advance(self, controller_action: np.ndarray) -> None:
-        """The lean step: per substep only ``mj_step1``, the OSC/gripper update, ``mj_step2``."""
+        """The lean step: per substep only ``mj_step1``, the OSC/gripper update, ``mj_step2``.
+
+        The first substep skips ``mj_step1`` while the state is the one the last
+        :meth:`_forward` left: its position and velocity stages are then exactly what
+        ``mj_step1`` would compute again (qpos, qvel, act, mocap and equality flags are
+        compared; a changed *model* needs ``mj_forward``, as MuJoCo's own API asks).
+        """
         model, data, controller = self.model, self.data, self.controller
         controller.set_action(controller_action)
-        for _ in range(self.n_substeps):
+        if self._state_key() != self._forwarded:
+            mujoco.mj_step1(model, data)
+        controller.apply()
+        mujoco.mj_step2(model, data)
+        for _ in range(self.n_substeps - 1):
             mujoco.mj_step1(model, data)
             controller.apply()
             mujoco.mj_step2(model, data)
-        mujoco.mj_forward(model, data)  # positions/contacts consistent with the new state
+        self._forward()  # positions/contacts consistent with the new state
         self.step_count += 1
+
+    def _state_key(self) -> tuple[bytes, ...]:
+        """What ``mj_step1``'s stages read from ``MjData`` (the model aside)."""
+        data = self.data
+        return (data.qpos.tobytes(), data.qvel.tobytes(), data.act.tobytes(),
+                data.mocap_pos.tobytes(), data.mocap_quat.tobytes(), data.eq_active.tobytes())
+
+    def _forward(self) -> None:
+        """``mj_forward``, remembering the state it was computed for (see :meth:`advance`)."""
+        mujoco.mj_forward(self.model, self.data)
+        self._forwarded = self._state_key()
 
     # ------------------------------------------------------------------ state readout
     def tcp_pose(self) -> tuple[np.ndarray, np.ndarray]:
@@ -252,47 +292,64 @@ class CoManiEnv:
         body = self.index.body[entity]
         return Pose(self.data.xpos[body].copy(), self.data.xquat[body].copy())
 
-    def contacts(self) -> frozenset[tuple[str, str]]:
-        """Pairs of touching owners (entities, "gripper", "table"), each pair sorted."""
+    def _touching_geoms(self) -> np.ndarray:
+        """(k, 2) geom ids of the contacts within 0.1 mm (what contacts and pinches count)."""
         ncon = self.data.ncon
         if ncon == 0:
+            return _NO_GEOM_PAIRS
+        contact = self.data.contact
+        return contact.geom[:ncon][contact.dist[:ncon] <= 1e-4]
+
+    def contacts(self, touching: np.ndarray | None = None) -> frozenset[tuple[str, str]]:
+        """Pairs of touching owners (entities, "gripper", "table"), each pair sorted.
+
+        ``touching``: :meth:`_touching_geoms`, when the caller has it already."""
+        geoms = self._touching_geoms() if touching is None else touching
+        if len(geoms) == 0:
             return frozenset()
-        geoms = self.data.contact.geom[:ncon]
-        touching = self.data.contact.dist[:ncon] <= 1e-4
-        owners = self.index.geom_owner[geoms[touching]]
-        pairs = set()
-        for a, b in owners:
-            if a != b and a in _CONTACT_OWNERS and b in _CONTACT_OWNERS:
-                pairs.add(tuple(sorted((OWNER_LABELS[a], OWNER_LABELS[b]))))
+        owners = self.index.geom_owner[geoms]
+        codes = set((owners[:, 0] * len(OWNER_LABELS) + owners[:, 1]).tolist())
+        pairs = {_owner_pair(code) for code in codes}
+        pairs.discard(None)
         return frozenset(pairs)
 
-    def pinched(self) -> frozenset[str]:
+    def pinched(self, touching: np.ndarray | None = None) -> frozenset[str]:
         """Entities touched by the left *and* the right finger at once (held between them when
-        the fingers are apart; the checkers add that condition)."""
-        ncon = self.data.ncon
-        if ncon == 0:
+        the fingers are apart; the checkers add that condition).
+
+        ``touching``: :meth:`_touching_geoms`, when the caller has it already."""
+        geoms = self._touching_geoms() if touching is None else touching
+        if len(geoms) == 0:
             return frozenset()
-        geoms = self.data.contact.geom[:ncon][self.data.contact.dist[:ncon] <= 1e-4]
-        sides: dict[str, set[int]] = {}
-        for pair in geoms:
-            for finger_geom, other in (pair, pair[::-1]):
-                side = self._finger_side[finger_geom]
-                owner = self.index.geom_owner[other]
-                if side >= 0 and owner in _CONTACT_OWNERS and self._finger_side[other] < 0:
-                    sides.setdefault(OWNER_LABELS[owner], set()).add(int(side))
-        return frozenset(label for label, touched in sides.items()
-                         if len(touched) == 2 and label != GRIPPER)
+        side = self._finger_side[geoms]
+        if side.max() < 0:  # no finger touches anything
+            return frozenset()
+        rows = np.flatnonzero(side.max(axis=1) >= 0)
+        sides: dict[int, set[int]] = {}
+        # a finger geom on one side of a contact, a reported non-finger owner on the other
+        for (side_a, side_b), (owner_a, owner_b) in zip(
+                side[rows].tolist(), self.index.geom_owner[geoms[rows]].tolist(), strict=True):
+            if side_a >= 0 and side_b < 0 and _IS_CONTACT_OWNER[owner_b]:
+                sides.setdefault(owner_b, set()).add(side_a)
+            if side_b >= 0 and side_a < 0 and _IS_CONTACT_OWNER[owner_a]:
+                sides.setdefault(owner_a, set()).add(side_b)
+        return frozenset(OWNER_LABELS[owner] for owner, both in sides.items()
+                         if len(both) == 2 and owner != _GRIPPER_ID)
 
     def world_state(self) -> WorldState:
         pos, rot = self.tcp_pose()
+        touching = self._touching_geoms()
+        positions = self.data.xpos[self._posed_bodies]  # gathered copies, a row per entity
+        quats = self.data.xquat[self._posed_bodies]
         return WorldState(
             step=self.step_count,
-            poses={e: self.entity_pose(e) for e in POSED_ENTITIES},
+            poses={e: Pose(p, q) for e, p, q in zip(POSED_ENTITIES, positions, quats,
+                                                     strict=True)},
             knob_angle=self.knob_angle(),
             eef=Pose(pos, matrix_to_quat(rot)),
             gripper_opening=self.gripper_opening(),
-            contacts=self.contacts(),
-            pinched=self.pinched(),
+            contacts=self.contacts(touching),
+            pinched=self.pinched(touching),
             eef_rotation=rot,
         )
 
@@ -303,10 +360,11 @@ class CoManiEnv:
             "eef_quat": world.eef.quat,
             "gripper_opening": np.array([world.gripper_opening]),
             "joint_pos": self.data.qpos[self.index.arm_qpos].copy(),
-            "object_poses": np.stack(
-                [np.concatenate([world.poses[e].pos, world.poses[e].quat]) for e in POSED_ENTITIES]
+            "object_poses": np.array(
+                [world.poses[e].pos.tolist() + world.poses[e].quat.tolist()
+                 for e in POSED_ENTITIES]
             ),
-            "object_names": np.array([e.value for e in POSED_ENTITIES]),
+            "object_names": _OBJECT_NAMES.copy(),
             "knob_angle": np.array([world.knob_angle]),
         }
 

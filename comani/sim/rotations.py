@@ -6,6 +6,8 @@ numpy, so training and inference code that converts rotations imports no simulat
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 try:
@@ -13,11 +15,32 @@ try:
 except ImportError:  # training / inference machines without the simulator
     mujoco = None
 
+try:  # numpy may take arctan2 from SVML on AVX512 CPUs; elsewhere it is the C library's atan2
+    from numpy.core._multiarray_umath import __cpu_features__ as _CPU_FEATURES
+
+    _LIBM_ARCTAN2 = _CPU_FEATURES.get("AVX512_SKX") is False
+except ImportError:
+    _LIBM_ARCTAN2 = False
+
+
+def arctan2(y: float, x: float) -> float:
+    """``float(np.arctan2(y, x))`` bit for bit, without a ufunc call where that is the C
+    library's ``atan2`` (as ``math.atan2``): the step loop calls it 25 times per control step."""
+    if _LIBM_ARCTAN2:
+        return math.atan2(y, x)
+    return float(np.arctan2(y, x))
+
+
+def norm(vector: np.ndarray) -> float:
+    """``np.linalg.norm`` of a real vector bit for bit (the same ``dot``), without its wrapper."""
+    flat = vector.ravel(order="K")
+    return math.sqrt(flat.dot(flat))
+
 
 def rotvec_to_matrix(rotvec: np.ndarray) -> np.ndarray:
     """Axis-angle vector -> 3x3 rotation matrix."""
     rotvec = np.asarray(rotvec, dtype=float)
-    angle = float(np.linalg.norm(rotvec))
+    angle = norm(rotvec)
     quat = np.array([1.0, 0.0, 0.0, 0.0])
     if angle > 1e-12:
         if mujoco is None:
@@ -77,13 +100,13 @@ def _numpy_matrix_to_quat(m: np.ndarray) -> np.ndarray:
 
 def quat_to_rotvec(quat_wxyz: np.ndarray) -> np.ndarray:
     quat = np.asarray(quat_wxyz, dtype=float)
-    quat = quat / np.linalg.norm(quat)
+    quat = quat / norm(quat)
     if quat[0] < 0:
         quat = -quat
-    sin_half = float(np.linalg.norm(quat[1:]))
+    sin_half = norm(quat[1:])
     if sin_half < 1e-12:
         return np.zeros(3)
-    angle = 2.0 * np.arctan2(sin_half, quat[0])
+    angle = 2.0 * arctan2(sin_half, float(quat[0]))
     return quat[1:] / sin_half * angle
 
 
