@@ -3,16 +3,11 @@ and records equal to the unbatched run's (on the fake env; the real simulator at
 
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 from typing import Any
 
 import pytest
-from test_runner import FAKE_POLICY, REPO, records_by_key
+from test_runner import FAKE_POLICY, records_by_key
 
 from comani.evaluation import fakes
 from comani.evaluation.records import EPISODES_FILE, EpisodeKey, compare_runs, read_episodes
@@ -151,31 +146,6 @@ def test_records_are_written_as_episodes_end_and_a_crashed_run_resumes(tmp_path:
     run_fake(tmp_path / "clean", variant="uneven")
     assert records_by_key(crashed) == records_by_key(tmp_path / "clean")
     assert run_fake(crashed, envs=3, variant="uneven").ran == 0
-
-
-def test_kill_9_of_a_batched_run_then_rerun(tmp_path: Path) -> None:
-    out = tmp_path / "run"
-    script = (
-        "from comani.evaluation import fakes\n"
-        "from comani.evaluation.runner import evaluate\n"
-        f"evaluate({FAKE_POLICY!r}, 'mod', tasks='0-3', trials=10, out_dir={str(out)!r},\n"
-        "         variant='slow', envs_per_worker=4, progress=False,\n"
-        "         env_factory=fakes.make_env, episode_fn=fakes.play_episode)\n"
-    )
-    child = subprocess.Popen([sys.executable, "-c", script], cwd=REPO)
-    deadline = time.monotonic() + 30
-    while len(read_episodes(out / EPISODES_FILE)) < 3:
-        assert child.poll() is None and time.monotonic() < deadline, "child ended too early"
-        time.sleep(0.02)
-    os.kill(child.pid, signal.SIGKILL)
-    child.wait()
-    done_before = len(read_episodes(out / EPISODES_FILE))
-    assert done_before < 40
-
-    summary = run_fake(out, envs=4, tasks="0-3", trials=10, variant="slow", max_steps=None)
-    assert summary.skipped == done_before and summary.ran == 40 - done_before
-    run_fake(tmp_path / "clean", tasks="0-3", trials=10, variant="slow", max_steps=None)
-    assert compare_runs(out, tmp_path / "clean") == []
 
 
 # ------------------------------------------------------------------ bad input

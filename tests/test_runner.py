@@ -25,6 +25,7 @@ from comani.evaluation.records import (
     EpisodeWriter,
     RecordsCorruptError,
     RunConflictError,
+    compare_runs,
     read_episodes,
 )
 from comani.evaluation.runner import episode_seed, evaluate, plan_episodes
@@ -151,15 +152,19 @@ def test_resume_after_a_crash_gives_the_same_set_without_duplicates(tmp_path: Pa
     assert run_fake(crashed).ran == 0  # a third run has nothing left to do
 
 
-def test_kill_9_mid_run_then_rerun(tmp_path: Path) -> None:
-    """The real thing: a separate process killed with SIGKILL while it writes records."""
+@pytest.mark.parametrize("envs", [1, 4])
+def test_kill_9_mid_run_then_rerun(tmp_path: Path, envs: int) -> None:
+    """The real thing: a separate process killed with SIGKILL while it writes records, unbatched
+    and with four environments per worker (``--envs-per-worker``); the rerun completes the run
+    as a clean one would have made it."""
     out = tmp_path / "run"
+    episode_fn = "run_episode" if envs == 1 else "play_episode"
     script = (
         "from comani.evaluation import fakes\n"
         "from comani.evaluation.runner import evaluate\n"
         f"evaluate({FAKE_POLICY!r}, 'mod', tasks='0-3', trials=10, out_dir={str(out)!r},\n"
-        "         variant='slow', progress=False, env_factory=fakes.make_env,\n"
-        "         episode_fn=fakes.run_episode)\n"
+        f"         variant='slow', envs_per_worker={envs}, progress=False,\n"
+        f"         env_factory=fakes.make_env, episode_fn=fakes.{episode_fn})\n"
     )
     child = subprocess.Popen([sys.executable, "-c", script], cwd=REPO)
     deadline = time.monotonic() + 30
@@ -171,8 +176,12 @@ def test_kill_9_mid_run_then_rerun(tmp_path: Path) -> None:
     done_before = len(read_episodes(out / EPISODES_FILE))
     assert done_before < 40
 
-    summary = run_fake(out, tasks="0-3", trials=10, variant="slow")
+    rerun = dict(tasks="0-3", trials=10, variant="slow", envs_per_worker=envs,
+                 episode_fn=getattr(fakes, episode_fn))
+    summary = run_fake(out, **rerun)
     assert summary.skipped == done_before and summary.ran == 40 - done_before
+    run_fake(tmp_path / "clean", tasks="0-3", trials=10, variant="slow")
+    assert compare_runs(out, tmp_path / "clean") == []
     assert len(records_by_key(out)) == 40
 
 
