@@ -98,6 +98,28 @@ def _metric_depth(buffer: np.ndarray, model: mujoco.MjModel) -> np.ndarray:
     return (d_coef / (buffer.astype(np.float64) + c_coef)).astype(np.float32)
 
 
+def _draw(renderer: mujoco.Renderer, segmentation: bool, colour: bool
+          ) -> tuple[np.ndarray | None, np.ndarray]:
+    """One ``mjr_render`` of the renderer's scene, read back as (colour or None, raw depth
+    buffer), bottom row first; ``segmentation`` draws in geom-id colours (the scene's flags are
+    restored after)."""
+    scene, context, rect = renderer._scene, renderer._mjr_context, renderer._rect
+    flags = scene.flags.copy()
+    if segmentation:
+        scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = True
+        scene.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = True
+    try:
+        if renderer._gl_context:
+            renderer._gl_context.make_current()
+        pixels = np.empty((rect.height, rect.width, 3), dtype=np.uint8) if colour else None
+        depth = np.empty((rect.height, rect.width), dtype=np.float32)
+        mujoco.mjr_render(rect, scene, context)
+        mujoco.mjr_readPixels(pixels, depth, rect, context)
+    finally:
+        np.copyto(scene.flags, flags)
+    return pixels, depth
+
+
 def depth_and_segmentation(renderer: mujoco.Renderer) -> tuple[np.ndarray, np.ndarray]:
     """Depth (metres) and geom ids (-1 = background) from ONE segmentation-mode render.
 
@@ -106,19 +128,9 @@ def depth_and_segmentation(renderer: mujoco.Renderer) -> tuple[np.ndarray, np.nd
     cost. It relies on the Renderer's internals of mujoco 3.9 (pinned);
     ``tests/test_perception.py`` checks it against the two separate renders.
     """
-    scene, context, rect = renderer._scene, renderer._mjr_context, renderer._rect
-    flags = scene.flags.copy()
-    scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = True
-    scene.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = True
-    try:
-        if renderer._gl_context:
-            renderer._gl_context.make_current()
-        colour = np.empty((rect.height, rect.width, 3), dtype=np.uint8)
-        depth = np.empty((rect.height, rect.width), dtype=np.float32)
-        mujoco.mjr_render(rect, scene, context)
-        mujoco.mjr_readPixels(colour, depth, rect, context)
-    finally:
-        np.copyto(scene.flags, flags)
+    colour, depth = _draw(renderer, segmentation=True, colour=True)
+    assert colour is not None
+    scene = renderer._scene
     segid = (colour[..., 0].astype(np.int64) + (colour[..., 1].astype(np.int64) << 8)
              + (colour[..., 2].astype(np.int64) << 16))
     lookup = np.full(scene.ngeom + 1, -1, dtype=np.int64)
@@ -136,30 +148,14 @@ def rgb_and_depth_buffer(renderer: mujoco.Renderer) -> tuple[np.ndarray, np.ndar
     wherever no transparent geom is in front of an opaque one (transparent geoms write no depth
     in an ordinary draw): :func:`transparent_geoms_hidden` says when that holds.
     """
-    scene, context, rect = renderer._scene, renderer._mjr_context, renderer._rect
-    if renderer._gl_context:
-        renderer._gl_context.make_current()
-    colour = np.empty((rect.height, rect.width, 3), dtype=np.uint8)
-    depth = np.empty((rect.height, rect.width), dtype=np.float32)
-    mujoco.mjr_render(rect, scene, context)
-    mujoco.mjr_readPixels(colour, depth, rect, context)
+    colour, depth = _draw(renderer, segmentation=False, colour=True)
+    assert colour is not None
     return np.flipud(colour), np.flipud(_metric_depth(depth, renderer._model))
 
 
 def segmentation_pass_depth(renderer: mujoco.Renderer) -> np.ndarray:
     """Depth (metres) of :func:`depth_and_segmentation`'s draw, without reading the colours."""
-    scene, context, rect = renderer._scene, renderer._mjr_context, renderer._rect
-    flags = scene.flags.copy()
-    scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = True
-    scene.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = True
-    try:
-        if renderer._gl_context:
-            renderer._gl_context.make_current()
-        depth = np.empty((rect.height, rect.width), dtype=np.float32)
-        mujoco.mjr_render(rect, scene, context)
-        mujoco.mjr_readPixels(None, depth, rect, context)
-    finally:
-        np.copyto(scene.flags, flags)
+    _, depth = _draw(renderer, segmentation=True, colour=False)
     return np.flipud(_metric_depth(depth, renderer._model))
 
 
