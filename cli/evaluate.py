@@ -135,6 +135,14 @@ def evaluate(
             "mark them.",
         ),
     ] = False,
+    allow_perception_mismatch: Annotated[
+        bool,
+        typer.Option(
+            "--allow-perception-mismatch",
+            help="Evaluate a checkpoint whose training points another perception version "
+            "made; its records say so.",
+        ),
+    ] = False,
     perception: Annotated[
         str,
         typer.Option(
@@ -178,7 +186,8 @@ def evaluate(
         backend=backend, ray_address=ray_address, out_dir=out, checkpoint=checkpoint,
         variant=variant, record=record, seed=seed, max_steps=max_steps, image_size=image_size,
         policy_kwargs=parse_policy_args(policy_arg or []), env_factory=env_factory,
-        episode_fn=episode_fn, allow_leakage=allow_leakage, policy_timeout=policy_timeout,
+        episode_fn=episode_fn, allow_leakage=allow_leakage,
+        allow_perception_mismatch=allow_perception_mismatch, policy_timeout=policy_timeout,
         perception=perception, isolate=isolate, envs_per_worker=envs_per_worker)
     summary = evaluate_request(
         request, progress=rich_progress(evaluate_columns) if progress else NoProgress)

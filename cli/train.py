@@ -129,7 +129,10 @@ def train(
     """Train a policy; checkpoints carry their config and the dataset hash, and training resumes."""
     from comani.policy_registry import get_trainer
     from policies.common.dataset import check_readable
-    from policies.common.provenance import training_leakage_warnings
+    from policies.common.provenance import (
+        training_leakage_warnings,
+        training_perception_warnings,
+    )
     from policies.common.runtime import resolve_device, resolve_precision
 
     limit_s = parse_duration(time_limit) if time_limit is not None else None
@@ -144,6 +147,10 @@ def train(
         from policies.common.training import load_checkpoint
 
         load_checkpoint(init_from)
+    for line in training_perception_warnings(data):
+        typer.echo(f"warning: {line}: `comani evaluate` will refuse the model (or mark its "
+                   "records, with --allow-perception-mismatch); regenerate the data with this "
+                   "version's `comani generate`", err=True)
     for line in training_leakage_warnings(data):
         typer.echo(f"leaving out {line}" if exclude_ood_anywhere else
                    f"warning: the data trains {line}: evaluating this checkpoint on that OOD "

@@ -18,9 +18,11 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
+from comani.errors import CoManiError
 from comani.paths import REPO_ROOT as REPO_ROOT
 from comani.paths import portable_path as portable_path
 from comani.policy_registry import UNTRAINED_POLICIES
+from comani.sim.perception_spec import PERCEPTION_VERSION
 from comani.tasks import Task
 from comani.tasks.leakage import (
     TRAINING_DATA_KNOWN,
@@ -32,6 +34,11 @@ from comani.tasks.leakage import (
 )
 
 SIDECAR_SUFFIX = ".provenance.json"
+
+
+class PerceptionMismatchError(CoManiError, ValueError):
+    """Evaluating a model whose training points another perception version made."""
+
 
 def sha256_of(path: str | Path) -> str | None:
     """The records' content hash, imported when used: ``comani.evaluation`` loads the rollout
@@ -96,14 +103,17 @@ def checkpoint_provenance(checkpoint: str | Path | None) -> dict[str, Any] | Non
 
 
 def guard(policy: str, checkpoint: str | Path | None, tasks: Iterable[Task],
-          allow_leakage: bool = False) -> dict[str, Any]:
+          allow_leakage: bool = False, allow_perception_mismatch: bool = False
+          ) -> dict[str, Any]:
     """Check the evaluated ``tasks`` against the checkpoint's training data.
 
     Returns what every record carries: ``training_data`` (known / unknown / none),
     ``trained_on`` (:func:`provenance_summary`, None when unknown), ``allow_leakage`` and
     ``leakage`` (paper index -> the overlaps, as text). Raises
     :class:`~comani.tasks.leakage.LeakageError` (one line naming each overlap) when an OOD
-    composition was trained on and ``allow_leakage`` is off.
+    composition was trained on and ``allow_leakage`` is off, and
+    :class:`PerceptionMismatchError` when the training points were perceived by another
+    perception version than this CoMani's and ``allow_perception_mismatch`` is off.
     """
     tasks = tuple(tasks)
     provenance = checkpoint_provenance(checkpoint)
@@ -112,14 +122,40 @@ def guard(policy: str, checkpoint: str | Path | None, tasks: Iterable[Task],
                   else TRAINING_DATA_UNKNOWN)
         return {"training_data": status, "allow_leakage": allow_leakage, "leakage": {},
                 "trained_on": None}
+    mismatch = perception_mismatch(provenance)
+    if mismatch and not allow_perception_mismatch:
+        raise PerceptionMismatchError(
+            f"{checkpoint} {mismatch}: its points mean something else here. Retrain on data "
+            "from this version's `comani generate`, or pass --allow-perception-mismatch to "
+            "evaluate it anyway (its records then say so)")
     overlaps = find_leakage(provenance, tasks)
     if overlaps and not allow_leakage:
         raise LeakageError(leakage_refusal(overlaps))
     leakage: dict[str, list[str]] = {}
     for overlap in overlaps:
         leakage.setdefault(str(overlap.evaluated.paper_index.value), []).append(str(overlap))
+    trained_on = provenance_summary(provenance)
+    if mismatch:
+        trained_on["perception_mismatch"] = mismatch
     return {"training_data": TRAINING_DATA_KNOWN, "allow_leakage": allow_leakage,
-            "leakage": leakage, "trained_on": provenance_summary(provenance)}
+            "leakage": leakage, "trained_on": trained_on}
+
+
+def trained_perception_versions(provenance: Mapping[str, Any]) -> list[int]:
+    """The perception versions the training files say made their points (none: not recorded,
+    as in checkpoints and datasets from before the field)."""
+    return sorted({d["perception_version"] for d in provenance.get("datasets", [])
+                   if isinstance(d.get("perception_version"), int)})
+
+
+def perception_mismatch(provenance: Mapping[str, Any]) -> str | None:
+    """``"was trained on points of perception v1, this CoMani perceives with v2"``, or None
+    when every recorded version is this CoMani's (or none is recorded)."""
+    stale = [v for v in trained_perception_versions(provenance) if v != PERCEPTION_VERSION]
+    if not stale:
+        return None
+    return (f"was trained on points of perception {', '.join(f'v{v}' for v in stale)}, this "
+            f"CoMani perceives with v{PERCEPTION_VERSION}")
 
 
 def provenance_summary(provenance: Mapping[str, Any]) -> dict[str, Any]:

@@ -308,3 +308,93 @@ def test_exclude_ood_anywhere_trains_a_model_every_suite_can_evaluate(
     from comani.provenance import checkpoint_provenance
     trained = checkpoint_provenance(tmp_path / "run")["trained_tasks"]
     assert sorted(e["paper_index"] for e in trained) == [0, 3]
+
+
+# -- perception version: a model's points must mean what this CoMani's perception makes ----------
+
+def _perceived_by(path: Path, version: int) -> Path:
+    """``path`` (a synthetic dataset) marked as perceived by perception ``version``."""
+    import h5py
+
+    with h5py.File(path, "r+") as handle:
+        env_args = json.loads(handle["data"].attrs["env_args"])
+        handle["data"].attrs["env_args"] = json.dumps(
+            {**env_args, "perception": {"version": version, "spec": "oracle"}})
+    return path
+
+
+def test_a_model_trained_on_another_perceptions_points_is_refused(tmp_path: Path) -> None:
+    from comani.provenance import PerceptionMismatchError
+    from comani.sim.perception_spec import PERCEPTION_VERSION
+
+    cfg = TrainConfig(steps=1, batch_size=4, warmup_steps=0, save_every=1, log_every=1)
+
+    def trained(name: str, version: int) -> Path:
+        data = _perceived_by(write_synthetic_dataset(
+            tmp_path / f"{name}.hdf5", parse_task_list("0", Suite.MOD), demos_per_task=2,
+            length=6), version)
+        return train_loop(_Regression(), _DemoDataset(data), cfg, tmp_path / name,
+                          policy="toy", config={}, dataset_hash=name).checkpoint
+
+    current = trained("current", PERCEPTION_VERSION)
+    stale = trained("stale", PERCEPTION_VERSION - 1)
+    entry = load_checkpoint(current)["provenance"]["datasets"][0]
+    assert entry["perception_version"] == PERCEPTION_VERSION
+    assert "perception_mismatch" not in guard("toy", current, suite_tasks("mod"))["trained_on"]
+    with pytest.raises(PerceptionMismatchError) as caught:
+        guard("toy", stale, suite_tasks("mod", "id"))
+    message = str(caught.value)
+    assert f"perception v{PERCEPTION_VERSION - 1}, this CoMani perceives with " \
+           f"v{PERCEPTION_VERSION}" in message
+    assert "--allow-perception-mismatch" in message and "\n" not in message
+    allowed = guard("toy", stale, suite_tasks("mod", "id"), allow_perception_mismatch=True)
+    assert f"perception v{PERCEPTION_VERSION - 1}" in allowed["trained_on"]["perception_mismatch"]
+    # a file that does not say (perception v1 data, synthetic data) passes unremarked
+    unknown = write_synthetic_dataset(tmp_path / "unknown.hdf5", parse_task_list("0", Suite.MOD),
+                                      demos_per_task=2, length=6)
+    assert "perception_version" not in dataset_provenance(_DemoDataset(unknown))["datasets"][0]
+
+
+def test_packs_keep_the_perception_version_and_train_warns_about_stale_files(
+        tmp_path: Path) -> None:
+    from comani.sim.perception_spec import PERCEPTION_VERSION
+    from policies.common.pack import write_pack
+    from policies.common.provenance import training_perception_warnings
+
+    def dataset(name: str, version: int) -> Path:
+        return _perceived_by(write_synthetic_dataset(
+            tmp_path / f"{name}.hdf5", parse_task_list("0,1", Suite.MOD), demos_per_task=3,
+            length=12), version)
+
+    stale = dataset("stale", PERCEPTION_VERSION - 1)
+    current = dataset("current", PERCEPTION_VERSION)
+    pack = write_pack([stale], tmp_path / "stale.pack.hdf5", text_encoder="fake").path
+    sources = WindowDataset(pack, obs_keys=("actor_points",), n_obs=2,
+                            horizon=2).source_datasets()
+    assert [s["perception_version"] for s in sources] == [PERCEPTION_VERSION - 1]
+    assert training_perception_warnings([current]) == []
+    for path in (stale, pack):
+        (line,) = training_perception_warnings([path])
+        assert line.startswith(str(path)) and f"perception v{PERCEPTION_VERSION - 1}" in line
+
+
+def test_cli_refuses_a_stale_perception_checkpoint_in_one_line(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from cli.main import main
+
+    checkpoint = tmp_path / "old.pt"
+    shutil.copyfile(__file__, checkpoint)  # any bytes: the fake policy ignores them
+    write_sidecar(checkpoint, {**registry_provenance([("mod", "id")], "test"),
+                               "datasets": [{"path": "datasets/mod.hdf5", "sha256": "0" * 64,
+                                             "perception_version": 1}]})
+    args = ["evaluate", "--policy", FAKE_POLICY, "--suite", "mod", "--tasks", "0", "-n", "1",
+            "--checkpoint", str(checkpoint), "--no-progress",
+            "--env-factory", "comani.evaluation.fakes:make_env",
+            "--episode-fn", "comani.evaluation.fakes:run_episode"]
+    assert main([*args, "--out", str(tmp_path / "refused")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "perception v1" in err
+    assert not (tmp_path / "refused").exists()
+    assert main([*args, "--out", str(tmp_path / "run"), "--allow-perception-mismatch"]) == 0
+    (record,) = [json.loads(line) for line in (tmp_path / "run" / "episodes.jsonl").open()]
+    assert "perception v1" in record["trained_on"]["perception_mismatch"]

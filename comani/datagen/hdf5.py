@@ -423,6 +423,20 @@ class Dataset:
         self.close()
 
 
+def recorded_perception(path: str | os.PathLike) -> dict[str, Any]:
+    """How a dataset's entity points were perceived: ``env_args["perception"]`` (version, views,
+    point mode, ...), written since perception v2; empty when the file does not say (datasets of
+    perception v1, synthetic test data). Reads only the attributes, not the demos."""
+    with h5py.File(path, "r") as handle:
+        data = handle.get("data")
+        raw = data.attrs.get("env_args", "{}") if data is not None else "{}"
+    try:
+        perception = json.loads(raw).get("perception")
+    except (json.JSONDecodeError, AttributeError):
+        return {}
+    return dict(perception) if isinstance(perception, Mapping) else {}
+
+
 def open_dataset(path: str | os.PathLike) -> Dataset:
     return Dataset(path)
 

@@ -33,7 +33,6 @@ every step.
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -43,7 +42,13 @@ from typing import Any
 
 import numpy as np
 
-from comani.datagen.hdf5 import OPTIONAL_OBS, Dataset, DatasetWriter, open_dataset
+from comani.datagen.hdf5 import (
+    OPTIONAL_OBS,
+    Dataset,
+    DatasetWriter,
+    open_dataset,
+    recorded_perception,
+)
 from comani.datagen.verify import dataset_env, demo_task
 from comani.errors import CoManiValueError
 from comani.processes import exit_with_parent
@@ -75,13 +80,7 @@ class AddObsReport:
 
 def dataset_point_mode(path: str | Path) -> str:
     """How a dataset's entity points were perceived ("sample" unless it records "track")."""
-    import h5py
-
-    with h5py.File(path, "r") as handle:
-        data = handle.get("data")
-        raw = data.attrs.get("env_args", "{}") if data is not None else "{}"
-    perception = json.loads(raw).get("perception") or {}
-    return str(perception.get("point_mode", DEFAULT_POINT_MODE))
+    return str(recorded_perception(path).get("point_mode", DEFAULT_POINT_MODE))
 
 
 def select_demos(dataset: Dataset, per_task: int | None) -> list[str]:

@@ -75,6 +75,8 @@ class EvaluationRequest:
     episode_fn: Callable[..., Any] | str | None = None
     #: Evaluate OOD tasks the checkpoint was trained on (records then name the overlap).
     allow_leakage: bool = False
+    #: Evaluate a model whose training points another perception version made (records say so).
+    allow_perception_mismatch: bool = False
     #: Seconds one ``reset``/``infer`` may take (None: no limit).
     policy_timeout: float | None = None
     #: A ``--perception`` spec (comani.sim.perception_spec), part of the run's identity.

@@ -178,7 +178,8 @@ def evaluate_request(request: EvaluationRequest, *,
     config, chosen, checkpoint_path = request.run_config()
     from comani.provenance import guard
 
-    training = guard(request.policy, checkpoint_path, chosen, request.allow_leakage)
+    training = guard(request.policy, checkpoint_path, chosen, request.allow_leakage,
+                     request.allow_perception_mismatch)
     check_backend_options(request.backend, request.workers, request.ray_address,
                           request.envs_per_worker)
     if request.uses_simulator:  # its scene files bound the number of trials

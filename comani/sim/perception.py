@@ -46,6 +46,7 @@ import numpy as np
 from comani.sim.camera import CAMERA_ALIASES, CameraModel, FrameSource, RenderedFrame
 from comani.sim.gripper_keypoints import gripper_keypoints
 from comani.sim.model_index import OWNER_ID
+from comani.sim.perception_spec import PERCEPTION_VERSION as PERCEPTION_VERSION
 from comani.sim.perception_spec import PerceptionSpec
 from comani.sim.robosuite_model import DEFAULT_CAMERA, TABLE_TOP_Z
 from comani.sim.rotations import quat_to_matrix
@@ -53,9 +54,6 @@ from comani.sim.state import EntityGeometry, Pose, WorldState
 from comani.tasks.registry import Subtask
 from comani.tasks.vocabulary import Entity
 
-#: Bumped when what perception produces for a state changes (cameras, sampling, tracking):
-#: datasets record it, so sets made with an older perception are recognisably superseded.
-PERCEPTION_VERSION = 2
 POINTS_PER_ENTITY = 32
 SCENE_POINTS = 1024
 #: Fewest visible pixels an entity's points are drawn from; with fewer, its track is used.

@@ -20,6 +20,11 @@ from typing import Any
 
 from comani.errors import CoManiError
 
+#: Bumped when what perception produces for a state changes (cameras, sampling, tracking):
+#: datasets record it, checkpoints carry it from their data, and the evaluator refuses a model
+#: trained on another version's points (comani.provenance). Here, apart from the simulator, so
+#: a training machine without one can check it.
+PERCEPTION_VERSION = 2
 DEFAULT_SPEC = "oracle"
 #: Short names of the model's cameras that perception can look through. ``shoulder`` is CoMani's
 #: own camera behind and above the robot (the reference frame of every ``*_points`` key);

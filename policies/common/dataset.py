@@ -34,7 +34,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from comani.datagen.hdf5 import DemoMeta
+from comani.datagen.hdf5 import DemoMeta, recorded_perception
 from comani.errors import CoManiError, CoManiFileNotFoundError
 from comani.protocol import ACTION_DIM
 from comani.tasks import PaperIndex, Split, Suite, get_task
@@ -397,19 +397,19 @@ class WindowDataset(Dataset):
                 digest.update(np.ascontiguousarray(group["actions"][()]).tobytes())
         return digest.hexdigest()[:16]
 
-    def source_datasets(self) -> list[dict[str, str]]:
-        """The dataset files the selected demos come from, ``[{"path", "sha256"}]`` in order:
-        the files themselves, or for a pack the HDF5 files it was packed from (their hashes
-        recorded at packing time), so provenance is the same whichever one training reads."""
-        out: dict[str, str] = {}
+    def source_datasets(self) -> list[dict[str, Any]]:
+        """The dataset files the selected demos come from, as :func:`source_entry` describes
+        them, in order: the files themselves, or for a pack the HDF5 files it was packed from
+        (described at packing time), so provenance is the same whichever one training reads."""
+        out: dict[str, dict[str, Any]] = {}
         for index, path in enumerate(self.paths):
             if index in self.packs:
                 used = {info.source for info in self.demos if info.file_index == index}
-                out.update({s["path"]: s["sha256"] for s in self.packs[index]["sources"]
+                out.update({s["path"]: dict(s) for s in self.packs[index]["sources"]
                             if s["path"] in used})
             elif any(info.file_index == index for info in self.demos):
-                out[str(path)] = file_sha256(path)
-        return [{"path": path, "sha256": digest} for path, digest in out.items()]
+                out[str(path)] = source_entry(path)
+        return list(out.values())
 
     def _read_language(self, handle: h5py.File) -> None:
         """A pack's precomputed embeddings (so training needs no text encoder)."""
@@ -427,6 +427,17 @@ class WindowDataset(Dataset):
             counts[label] = counts.get(label, 0) + 1
         return {"files": [str(p) for p in self.paths], "demos": len(self.demos),
                 "samples": len(self), "demos_per_task": counts}
+
+
+def source_entry(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """How provenance names a training file: ``path``, ``sha256`` and, when the file records
+    it, ``perception_version`` (the evaluator refuses a model whose points were perceived by
+    another version than the one it evaluates with: comani.provenance)."""
+    entry: dict[str, Any] = {"path": str(path), "sha256": file_sha256(path)}
+    version = recorded_perception(path).get("version")
+    if isinstance(version, int):
+        entry["perception_version"] = version
+    return entry
 
 
 def file_sha256(path: str | os.PathLike[str]) -> str:

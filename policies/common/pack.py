@@ -19,8 +19,9 @@ sample order, metadata, task identity and dataset hash (``fingerprint``):
 * one gzip chunk per array, in the HDF5 1.10 file format (:data:`LIBVER`): the 1.8-compatible
   default spends ~3 KiB of B-tree and header per array, a quarter of a 600-demo pack;
 * each demo's ``comani`` metadata verbatim (the trained tasks' subtask graphs), the source files'
-  SHA-256 (the leakage guard's dataset hashes), and the language embeddings of the vocabulary
-  precomputed with the text encoder, so the GPU machine needs no encoder, simulator or assets.
+  SHA-256 and perception version (the dataset entries of the checkpoint's provenance), and the
+  language embeddings of the vocabulary precomputed with the text encoder, so the GPU machine
+  needs no encoder, simulator or assets.
 
 Reading back: float16 arrays return in the source dtype, constants are repeated, the actor is
 rebuilt; see :func:`policies.common.dataset.read_array`.
@@ -47,7 +48,7 @@ from policies.common.dataset import (
     WindowDataset,
     array_path,
     decode_array,
-    file_sha256,
+    source_entry,
 )
 
 #: 2: actor keypoints rebuilt from the TCP pose, HDF5 1.10 format, one chunk per array.
@@ -104,7 +105,7 @@ def write_pack(sources: Sequence[str | Path], out: str | Path, *, split: str | N
                             include_ood=include_ood, exclude_ood_anywhere=exclude_ood_anywhere)
     if dataset.packs:
         raise CoManiValueError("the inputs include a pack; pack the original .hdf5 datasets")
-    source_list = [{"path": str(p), "sha256": file_sha256(p)} for p in paths]
+    source_list = [source_entry(p) for p in paths]
     source_index = {str(p): i for i, p in enumerate(paths)}
     language = _language_table(dataset, text_encoder)
     header = {"format": PACK_FORMAT, "comani": __version__, "split": split,

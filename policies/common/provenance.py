@@ -81,3 +81,27 @@ def training_leakage_warnings(paths: Iterable[str | Path]) -> list[str]:
     out."""
     trained = trained_tasks_from_demos(_training_demo_metas(paths))
     return ood_elsewhere({"trained_tasks": trained})
+
+
+def training_perception_warnings(paths: Iterable[str | Path]) -> list[str]:
+    """One line per training file whose points another perception version made than this
+    CoMani's (``comani evaluate`` refuses the model it trains); files that do not record a
+    version (perception v1, synthetic data) pass unremarked."""
+    import h5py
+
+    from comani.datagen.hdf5 import recorded_perception
+    from comani.sim.perception_spec import PERCEPTION_VERSION
+    from policies.common.dataset import read_pack_header
+
+    lines = []
+    for path in paths:
+        with h5py.File(path, "r") as handle:
+            pack = read_pack_header(handle)
+        versions = ({s.get("perception_version") for s in pack["sources"]} if pack is not None
+                    else {recorded_perception(path).get("version")})
+        stale = sorted(v for v in versions if isinstance(v, int) and v != PERCEPTION_VERSION)
+        if stale:
+            lines.append(f"{path} holds points of perception "
+                         f"{', '.join(f'v{v}' for v in stale)}, this CoMani perceives with "
+                         f"v{PERCEPTION_VERSION}")
+    return lines
