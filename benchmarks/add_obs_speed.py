@@ -148,15 +148,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             run["speedup_vs_old_wall"] = round(run["frames_per_s"] / old["frames_per_s"], 2)
             run["speedup_vs_old_cpu"] = round(old["steady_cpu_ms_per_frame"]
                                               / max(run["steady_cpu_ms_per_frame"], 1e-9), 2)
-    result = {"benchmark": "add_obs_speed", "data": str(args.data), "demos": args.demos,
-              "obs": keys, "identical": identical, "full_frames": args.full_frames,
-              "startup_cpu_s": startup,
-              "load_average": [round(v, 2) for v in os.getloadavg()],
-              "cpu_count": os.cpu_count(), "runs": runs,
-              "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-    args.out.mkdir(parents=True, exist_ok=True)
-    path = args.out / f"add_obs_speed-{time.strftime('%Y%m%d-%H%M%S')}.json"
-    path.write_text(json.dumps(result, indent=2) + "\n")
+    from comani.benchmark_results import write_benchmark_result
+
+    result = {"data": str(args.data), "demos": args.demos, "obs": keys, "identical": identical,
+              "full_frames": args.full_frames, "startup_cpu_s": startup, "runs": runs}
+    path = write_benchmark_result("add_obs_speed", result, args.out)
     print(f"identical: {identical}; wrote {path}")
     return result
 

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import tempfile
 import time
 from pathlib import Path
@@ -84,7 +83,6 @@ def run(tasks: str, demos: int, workers: int, points_every: int, num_sources: in
             full / (60.0 * new / report.wall_seconds), 1),
         "extrapolated_full_mod_minutes_dedicated_cores": round(
             (full * cpu_per_demo + FULL_TASKS * sources_cpu_per_task) / workers / 60.0, 1),
-        "load_average": os.getloadavg(),
     }
 
 
@@ -100,10 +98,11 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bench_datagen_") as tmp:
         result = run(args.tasks, args.demos, args.workers, args.points_every, args.num_sources,
                      Path(tmp))
-    text = json.dumps(result, indent=2)
-    print(text)
+    print(json.dumps(result, indent=2))
     if args.json:
-        args.json.write_text(text + "\n")
+        from comani.benchmark_results import write_benchmark_result
+
+        print(f"wrote {write_benchmark_result('bench_datagen', result, path=args.json)}")
 
 
 if __name__ == "__main__":

@@ -19,8 +19,9 @@ Three measurements in one run, on the same scene:
   asking the policy once per batch (``comani evaluate --envs-per-worker N``), side by side,
   the same episodes at each N, timed from the first episode to the last record (set-up apart).
 
-Results go to ``benchmarks/results/bench_eval-<suite>-<policy>-<time>.json`` with the machine's
-CPU count, so numbers from different machines are not compared by accident.
+Results go to ``benchmarks/results/bench_eval-<suite>-<policy>-<time>.json`` with the context
+every benchmark result carries (git revision, time, CPUs, load average:
+``comani.benchmark_results``), so numbers from different machines are not compared by accident.
 
     python benchmarks/bench_eval.py --suite mod --policy scripted     # or: comani bench
     python benchmarks/bench_eval.py --policy graphpoint --device cuda --envs-per-worker 1,4,8
@@ -28,10 +29,7 @@ CPU count, so numbers from different machines are not compared by accident.
 
 from __future__ import annotations
 
-import json
 import os
-import platform
-import re
 import statistics
 import sys
 import tempfile
@@ -47,7 +45,7 @@ for _path in (REPO, REPO / "benchmarks"):  # run as a script from anywhere; benc
     if str(_path) not in sys.path:
         sys.path.insert(0, str(_path))
 
-from comani import __version__, source_revision  # noqa: E402
+from comani.benchmark_results import RESULTS_DIR, write_benchmark_result  # noqa: E402
 from comani.protocol import PROPRIO_KEYS  # noqa: E402
 from comani.tasks import parse_task_list  # noqa: E402
 
@@ -270,13 +268,6 @@ def run_bench(suite: str = "mod", policy: str = "scripted", checkpoint: str | No
     batched = {"batched": time_batched(suite, policy, checkpoint, variant, episodes, max_steps,
                                        fake, envs_per_worker)} if envs_per_worker else {}
     return {
-        "benchmark": "bench_eval",
-        "comani_version": __version__,
-        "source_revision": source_revision(),
-        "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
-        "machine": {"cpus": os.cpu_count(), "load_average_1min": os.getloadavg()[0],
-                    "platform": platform.platform(),
-                    "python": platform.python_version()},
         "suite": suite, "policy": policy, "checkpoint": checkpoint, "variant": variant,
         "fake_env": fake,
         "task": {"paper_index": task.paper_index.value, "code_id": task.code_id.value},
@@ -285,14 +276,9 @@ def run_bench(suite: str = "mod", policy: str = "scripted", checkpoint: str | No
     }
 
 
-def write_result(result: dict[str, Any], out_dir: Path = REPO / "benchmarks" / "results") -> Path:
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    policy = re.sub(r"[^A-Za-z0-9_.-]+", "_", result["policy"])
-    stamp = result["time"].replace(":", "").replace("-", "")
-    path = out_dir / f"bench_eval-{result['suite']}-{policy}-{stamp}.json"
-    path.write_text(json.dumps(result, indent=2) + "\n")
-    return path
+def write_result(result: dict[str, Any], out_dir: Path = RESULTS_DIR) -> Path:
+    return write_benchmark_result("bench_eval", result, out_dir,
+                                  tag=f"{result['suite']}-{result['policy']}")
 
 
 ROWS = (
@@ -320,7 +306,7 @@ def print_table(result: dict[str, Any]) -> None:
 
     title = (f"comani bench: {result['suite']} task {result['task']['paper_index']}, "
              f"policy {result['policy']}{' (fake env)' if result['fake_env'] else ''}, "
-             f"{result['machine']['cpus']} CPUs")
+             f"{os.cpu_count()} CPUs")
     table = Table(title=title, title_justify="left")
     table.add_column("measure")
     table.add_column("value", justify="right")

@@ -21,7 +21,6 @@ from its float16 TCP pose), open-loop chunk error on the same windows
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 import time
@@ -140,13 +139,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
               f"{estimate / 2**20:.1f} MiB for {MOD_DEMOS} demos (budget {BUDGET_MIB} MiB); "
               f"measured {small['bytes'] / 2**20:.2f} / {large['bytes'] / 2**20:.2f} MiB for "
               f"{small['demos']} / {large['demos']} demos")
-    from comani import source_revision
+    from comani.benchmark_results import write_benchmark_result
 
-    report = {"benchmark": "bench_pack", "source_revision": source_revision(), "rows": rows,
+    report = {"rows": rows,
               "learning": learning_check(args.learning) if args.learning else None}
-    args.out.mkdir(parents=True, exist_ok=True)
-    path = args.out / f"bench_pack-{time.strftime('%Y%m%d-%H%M%S')}.json"
-    path.write_text(json.dumps(report, indent=2))
+    path = write_benchmark_result("bench_pack", report, args.out)
     print(f"wrote {path}")
     return report
 

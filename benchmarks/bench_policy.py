@@ -22,9 +22,7 @@ count and load average, because on shared machines the load changes the numbers 
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import statistics
 import sys
 import time
@@ -183,7 +181,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     import torch
 
-    from comani import __version__, source_revision
+    from comani.benchmark_results import write_benchmark_result
     from policies.common.runtime import resolve_device, set_inference_threads
 
     args.threads = set_inference_threads(args.threads)
@@ -220,13 +218,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 except Exception as exc:  # a failed row must not lose the others
                     rows.append({"config": name, "encoder_precision": precision,
                                  "freeze": freeze, "error": f"{type(exc).__name__}: {exc}"})
-    report = {"benchmark": "bench_policy", "comani": __version__,
-              "source_revision": source_revision(), "torch": torch.__version__,
-              "threads": args.threads, "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
-              "cpu_count": os.cpu_count(),
-              "machine": platform.processor() or platform.machine(),
-              "load_average_before": load_before, "load_average_after": os.getloadavg(),
-              "results": rows, "training": training}
+    report = {"torch": torch.__version__, "threads": args.threads,
+              "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
+              "load_average_before": load_before, "results": rows, "training": training}
     for row in rows:
         if "error" in row:
             print(f"{row['config']:>6} ({row['encoder_precision']} encoder): FAILED "
@@ -243,9 +237,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
               f"CPU time {row['cpu_median_ms']:.1f} ms")
     print(f"load average before/after: {load_before[0]:.1f} / {os.getloadavg()[0]:.1f} on "
           f"{os.cpu_count()} CPUs")
-    args.out.mkdir(parents=True, exist_ok=True)
-    path = args.out / f"bench_policy-{time.strftime('%Y%m%d-%H%M%S')}.json"
-    path.write_text(json.dumps(report, indent=2))
+    path = write_benchmark_result("bench_policy", report, args.out)
     print(f"wrote {path}")
     return report
 

@@ -23,7 +23,6 @@ a little from the driven trajectory's used here).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import subprocess
 import sys
@@ -241,7 +240,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
     args = parser.parse_args(argv)
 
-    import comani  # the headless GL default, before MuJoCo loads
     from comani.sim.env import CoManiEnv
     from comani.tasks import suite_tasks
 
@@ -273,14 +271,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         added = row.get("cpu_added_over_physics")
         print(f"  {row['part']:54s} {row['cpu_ms']:7.2f} ms {row['cpu_over_physics']:5.2f}x"
               + (f"  (+{added:.3f})" if added is not None else ""))
-    result = {"benchmark": "bench_step", "revision": args.revision,
-              "source_revision": comani.source_revision(), "suite": args.suite,
-              "steps": args.steps, "rounds": args.rounds, "old_vs_new": compared,
-              "breakdown": parts, "load_average": [round(v, 2) for v in os.getloadavg()],
-              "cpu_count": os.cpu_count(), "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
-    args.out.mkdir(parents=True, exist_ok=True)
-    path = args.out / f"bench_step-{time.strftime('%Y%m%d-%H%M%S')}.json"
-    path.write_text(json.dumps(result, indent=2) + "\n")
+    from comani.benchmark_results import write_benchmark_result
+
+    result = {"revision": args.revision, "suite": args.suite, "steps": args.steps,
+              "rounds": args.rounds, "old_vs_new": compared, "breakdown": parts}
+    path = write_benchmark_result("bench_step", result, args.out)
     print(f"wrote {path}")
     return result
 

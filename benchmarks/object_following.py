@@ -23,7 +23,6 @@ whether the policy reads the present or the past. No simulator; results go to
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -134,8 +133,9 @@ def main(argv: list[str] | None = None) -> int:
     result.update(policy=args.policy, checkpoint=checkpoint, data=str(args.data),
                   seed=args.seed, wall_s=round(time.perf_counter() - start, 1))
     args.out.mkdir(parents=True, exist_ok=True)
-    path = args.out / f"object_following-{args.policy}-{time.strftime('%Y%m%d-%H%M%S')}.json"
-    path.write_text(json.dumps(result, indent=2) + "\n")
+    from comani.benchmark_results import write_benchmark_result
+
+    path = write_benchmark_result("object_following", result, args.out, tag=args.policy)
     gain = result["gain"]
     print(f"{args.policy} ({checkpoint}): object-following gain {gain['all_frames']['mean']:.2f} "
           f"(patient shifted {100 * args.shift:.0f} cm in all frames; current frame only: "

@@ -23,7 +23,6 @@ No simulator is involved, so it runs anywhere the dataset is. Results go to
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -117,8 +116,9 @@ def main(argv: list[str] | None = None) -> int:
                   policy_args=args.policy_arg,
                   seed=args.seed, wall_s=round(time.perf_counter() - start, 1))
     args.out.mkdir(parents=True, exist_ok=True)
-    path = args.out / f"open_loop-{args.policy}-{time.strftime('%Y%m%d-%H%M%S')}.json"
-    path.write_text(json.dumps(result, indent=2) + "\n")
+    from comani.benchmark_results import write_benchmark_result
+
+    path = write_benchmark_result("open_loop", result, args.out, tag=args.policy)
     print(f"{args.policy}: chunk position error {100 * result['position_error_m']:.1f} cm "
           f"(hold the TCP: {100 * result['hold_error_m']:.1f} cm), gripper sign agreement "
           f"{100 * result['gripper_sign_agreement']:.0f}% over {result['windows']} windows")

@@ -10,9 +10,7 @@ headers), how many demos rebuild their actor keypoints from the TCP pose, and th
 
 from __future__ import annotations
 
-import json
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -60,8 +58,9 @@ def main(argv: list[str] | None = None) -> int:
     if str(REPO) not in sys.path:  # run as a script from anywhere
         sys.path.insert(0, str(REPO))
     rows = [measure(path) for path in paths]
-    out = REPO / "benchmarks" / "results" / f"pack_size-{time.strftime('%Y%m%d-%H%M%S')}.json"
-    out.write_text(json.dumps({"budget_mib": BUDGET_MIB, "packs": rows}, indent=2) + "\n")
+    from comani.benchmark_results import write_benchmark_result
+
+    out = write_benchmark_result("pack_size", {"budget_mib": BUDGET_MIB, "packs": rows})
     for row in rows:
         print(f"{row['pack']}: {row['mib']} MiB, {row['demos']} demos, {row['frames']} frames, "
               f"{row['bytes_per_frame']} B per frame (budget {BUDGET_MIB} MiB)")
