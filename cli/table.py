@@ -169,5 +169,27 @@ def _print_comparisons(console, episodes, metric: str | None) -> None:
             console.print(f"{Suite(suite_name).title}: {result.summary()}{extra}", markup=False)
 
 
+def failures(
+    runs: Annotated[
+        list[Path],
+        typer.Argument(help="Run directories (holding episodes.jsonl) or episodes.jsonl files."),
+    ],
+    top: Annotated[
+        int, typer.Option("--top", min=1, help="Reasons listed per failure class.")
+    ] = 3,
+) -> None:
+    """Why episodes failed: patient never moved, moved without the instructed action, goal met
+    by another action, or acted and missed; with the checkers' commonest reasons."""
+    from rich.console import Console
+
+    from comani import metrics, tables
+
+    episodes = metrics.load_runs(runs)
+    console = Console()
+    for rich_table in tables.failure_tables(episodes, top):
+        console.print(rich_table)
+
+
 def register(app: typer.Typer) -> None:
     app.command("table")(table)
+    app.command("failures")(failures)

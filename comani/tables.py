@@ -520,3 +520,41 @@ def switch_table(episodes: pd.DataFrame):
         table.add_row(escape(str(row["run"])), str(row["episodes"]),
                       *(str(row[o]) for o in outcomes))
     return table
+
+
+def failure_tables(episodes: pd.DataFrame, per_class: int = 3) -> list:
+    """Why episodes failed (:mod:`comani.metrics.failures`), per run and suite: the classes by
+    split, then each class's commonest reasons (the checkers' sentences, numbers as #)."""
+    from rich.markup import escape
+    from rich.table import Table
+
+    from comani.metrics.failures import CLASSES
+
+    counts = metrics.failure_counts(episodes)
+    top = metrics.top_reasons(episodes, per_class)
+    out = []
+    for (run, suite), part in counts.groupby(["run", "suite"], sort=False):
+        title = f"{escape(str(run))} on {Suite(suite).title}: why episodes failed"
+        classes = Table(title=title, title_justify="left",
+                        caption=f"share: of all {part['episodes'].iloc[0]} episodes. ACSR "
+                                "counts a goal met by another action as a failure, SR as a "
+                                "success.", caption_justify="left")
+        for name in ("class", "ID", "OOD", "share"):
+            classes.add_column(name, justify="left" if name == "class" else "right",
+                               no_wrap=True)
+        for _, r in part.iterrows():
+            classes.add_row(r["failure"], str(r["id"]), str(r["ood"]), f"{100 * r['share']:.1f}%")
+        reasons = Table(title=f"commonest reasons per class (top {per_class})",
+                        title_justify="left")
+        reasons.add_column("class", no_wrap=True)
+        reasons.add_column("episodes", justify="right", no_wrap=True)
+        reasons.add_column("reason")
+        reasons.add_column("tasks", max_width=10)
+        mine = top[(top["run"] == run) & (top["suite"] == suite)]
+        mine = mine.assign(order=mine["failure"].map(CLASSES.index)).sort_values(
+            ["order", "count"], ascending=[True, False], kind="stable")
+        for _, r in mine.iterrows():
+            reasons.add_row(r["failure"], str(r["count"]), escape(r["reason"]),
+                            ", ".join(map(str, r["tasks"])))
+        out += [classes, reasons]
+    return out

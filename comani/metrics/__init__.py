@@ -7,12 +7,14 @@ SR_3 definitions are kept apart by name (:func:`sr_k_ordered_prefix`, :func:`sr_
 The package's parts: :mod:`~comani.metrics.loading` (records to validated rows),
 :mod:`~comani.metrics.rates` (per-episode definitions, per-task rates, means over tasks),
 :mod:`~comani.metrics.statistics` (Wilson intervals, exact McNemar),
+:mod:`~comani.metrics.failures` (why episodes failed, from the checkers' verdicts),
 :mod:`~comani.metrics.reference` (the paper's published tables, package data) and
 :mod:`~comani.metrics.synthetic` (runs with exact rates for tests and demos). The record format
 itself is :mod:`comani.episode_records`.
 """
 
 from comani.episode_records import RecordError
+from comani.metrics.failures import classify_failure, failure_counts, top_reasons
 from comani.metrics.loading import (
     ERROR_COLUMNS,
     load_error_records,
@@ -54,10 +56,12 @@ from comani.metrics.synthetic import synthetic_episode, synthetic_run, write_run
 __all__ = [
     "ATOMIC_AGGREGATES", "BINARY_METRICS", "ERROR_COLUMNS", "SEQ_AGGREGATES", "SWITCH_OUTCOMES",
     "TASK_METRICS", "PairedComparison", "RecordError", "aggregate_groups", "aggregate_means",
-    "aggregate_names", "classify_switches", "load_error_records", "load_records",
+    "aggregate_names", "classify_failure", "classify_switches", "failure_counts",
+    "load_error_records", "load_records",
     "load_reference", "load_run", "load_runs", "mcnemar_exact", "ordered_prefix_length",
     "paired_comparison", "parse_error_record", "parse_record", "pooled_rates",
     "prefix_disagreements", "progress", "run_label", "sr_3_final_goals", "sr_k_ordered_prefix",
-    "switch_audit", "synthetic_episode", "synthetic_run", "task_metrics", "wilson_interval",
+    "switch_audit", "synthetic_episode", "synthetic_run", "task_metrics", "top_reasons",
+    "wilson_interval",
     "write_run",
 ]

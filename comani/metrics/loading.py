@@ -26,6 +26,7 @@ from comani.episode_records import (
     read_record_lines,
 )
 from comani.errors import CoManiFileNotFoundError, CoManiValueError
+from comani.metrics.failures import classify_failure
 from comani.metrics.rates import classify_switches, ordered_prefix_length
 from comani.tasks import CodeId, PaperIndex, Suite, Task, get_task
 
@@ -80,6 +81,7 @@ def parse_record(raw: Any, where: str) -> dict[str, Any]:
     switch = record.switch.lower()
     variant = record.variant or None
     recorded_prefix = result.get("ordered_prefix")
+    failure, failure_reason = classify_failure(result)
     return {
         "run": run_label(str(record.policy), variant, switch),
         "suite": task.suite.value,
@@ -105,6 +107,9 @@ def parse_record(raw: Any, where: str) -> dict[str, Any]:
         "leaked": bool(record.leakage),
         "training_data": str(record.training_data or "unrecorded"),
         "switches": classify_switches(result),
+        # why it failed (comani.metrics.failures): None for an ACSR success
+        "failure": failure,
+        "failure_reason": failure_reason,
         "steps": result.get("steps"),
         "wall_time": result.get("wall_time"),
         "source": where,
