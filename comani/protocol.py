@@ -41,7 +41,8 @@ every call (GraphPoint); ``"track"`` keeps the same surface points on each entit
 episode, moved rigidly with it (persistent correspondences, as Point Policy's tracker gives).
 The evaluator perceives with that mode and records it in the run's identity; so that the run
 knows it before a worker builds the policy, the registered factory (``make_policy``) declares
-the same attribute (:func:`declared_point_mode`).
+the same attribute, or a ``point_mode_of(**factory_kwargs)`` that finds it out (the remote
+policy asks its server; :func:`declared_point_mode`).
 
 Actions are 7-vectors: absolute TCP target position (3, world), absolute orientation as an
 axis-angle vector (3, world), and the gripper command in [-1, 1] (+1 closes).
@@ -140,9 +141,16 @@ class PointModeError(CoManiError, ValueError):
     """A policy declares a point mode that perception does not have."""
 
 
-def declared_point_mode(policy: Any) -> str:
-    """The ``point_mode`` a policy (or its factory) declares; ``"sample"`` when it says none."""
-    mode = getattr(policy, "point_mode", DEFAULT_POINT_MODE)
+def declared_point_mode(policy: Any, **factory_kwargs: Any) -> str:
+    """The ``point_mode`` a policy (or its factory) declares; ``"sample"`` when it says none.
+
+    A factory whose policies learn their mode only once built (a remote policy asks its server)
+    declares a callable ``point_mode_of(**factory_kwargs)`` instead, which the evaluator calls
+    with the run's factory arguments before any worker starts.
+    """
+    probe = getattr(policy, "point_mode_of", None)
+    mode = (probe(**factory_kwargs) if callable(probe)
+            else getattr(policy, "point_mode", DEFAULT_POINT_MODE))
     if mode not in POINT_MODES:
         raise PointModeError(f"point_mode {mode!r} of {type(policy).__name__} is not one of "
                              f"{', '.join(POINT_MODES)}")

@@ -6,7 +6,8 @@ scalar ``{"__npgeneric__": true, "data": value, "dtype": ...}``), so nothing is 
 language can speak it. A session:
 
 1. the client connects; the server sends its metadata ``{"protocol": "comani/1", "name": ...,
-   "observation_keys": [...], "control": "absolute"}``;
+   "observation_keys": [...], "control": "absolute", "point_mode": "sample"}`` (``point_mode``:
+   how the evaluator must perceive entity points for it, comani.protocol; absent: "sample");
 2. ``reset``: the client sends ``{"__comani__": "reset", "instruction": ..., "graph": {...}}``,
    the server answers ``{"ok": true}``;
 3. ``infer``: the client sends the observation dict (plus ``"prompt"``: the active instruction),
@@ -41,7 +42,7 @@ import numpy as np
 
 from comani.errors import CoManiError, CoManiValueError
 from comani.evaluation.errors import InfrastructureError
-from comani.protocol import Policy
+from comani.protocol import DEFAULT_POINT_MODE, POINT_MODES, Policy, declared_point_mode
 from comani.tasks import Action, Entity, Modifier, PaperIndex, Subtask, Suite
 
 PROTOCOL = "comani/1"
@@ -156,6 +157,11 @@ class RemotePolicy:
         self.observation_keys = frozenset(self.metadata.get("observation_keys", ())) | needed
         self.control: str = self.metadata.get("control",
                                               "delta" if variant == "openpi" else "absolute")
+        #: The served policy's point mode (comani.protocol), as its server declares it.
+        self.point_mode: str = str(self.metadata.get("point_mode", DEFAULT_POINT_MODE))
+        if self.point_mode not in POINT_MODES:
+            raise RemotePolicyError(f"the policy server at {url} declares point_mode "
+                                    f"{self.point_mode!r}, not one of {', '.join(POINT_MODES)}")
 
     def reset(self, instruction: str, graph: Subtask) -> None:
         self._prompt = instruction
@@ -256,6 +262,20 @@ def make_policy(checkpoint: str | None = None, variant: str | None = None,
     return RemotePolicy(url, variant=variant or "comani", timeout_s=timeout_s)
 
 
+def point_mode_of(variant: str | None = None, url: str = DEFAULT_URL, timeout_s: float = 60.0,
+                  **_: Any) -> str:
+    """The served policy's point mode, asked of the server before the run starts (a Point Policy
+    served remotely needs tracked points, and the run's identity must say so)."""
+    remote = RemotePolicy(url, variant=variant or "comani", timeout_s=timeout_s)
+    try:
+        return remote.point_mode
+    finally:
+        remote.close()
+
+
+make_policy.point_mode_of = point_mode_of  # type: ignore[attr-defined]
+
+
 # ------------------------------------------------------------------------------------------
 # Server
 # ------------------------------------------------------------------------------------------
@@ -305,6 +325,7 @@ class PolicyServer:
                 "name": self.name,
                 "observation_keys": sorted(getattr(policy, "observation_keys", ())),
                 "control": getattr(policy, "control", "absolute"),
+                "point_mode": declared_point_mode(policy),
             }))
             for data in connection:
                 message, request_id = _read_request(data)

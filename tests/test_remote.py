@@ -104,9 +104,10 @@ def test_two_workers_share_a_server_with_a_policy_per_connection(tmp_path: Path)
     with PolicyServer(factory, port=0) as running:
         evaluate("remote", "mod", out_dir=tmp_path / "remote", workers=2,
                  policy_kwargs={"url": f"ws://127.0.0.1:{running.port}"}, **common)
-        # a worker holds one connection; under load one worker may finish every episode
-        # before the other connects, so the evaluation opened one or two
-        assert 1 <= len(built) <= 2
+        # planning asks the server for its point mode (one connection); a worker holds one
+        # connection, and under load one worker may finish every episode before the other
+        # connects, so the evaluation opened two or three
+        assert 2 <= len(built) <= 3
         before = len(built)
         clients = [RemotePolicy(f"ws://127.0.0.1:{running.port}") for _ in range(2)]
         for client in clients:
@@ -272,3 +273,24 @@ def test_serve_on_a_port_in_use_or_with_an_unbuildable_policy_is_one_line(
     code = main(["serve", "-p", "comani.evaluation.fakes:FakeEnv", "--policy-arg", "x=1"])
     err = capsys.readouterr().err.strip()
     assert code == 2 and len(err.splitlines()) == 1 and "could not build policy" in err
+
+
+class _TrackingPolicy(fakes.FakePolicy):
+    """A fake that, like Point Policy, needs tracked entity points."""
+
+    point_mode = "track"
+
+
+def test_a_served_tracking_policy_is_evaluated_with_tracked_points(tmp_path: Path) -> None:
+    import json
+
+    with PolicyServer(_TrackingPolicy, port=0) as running:
+        url = f"ws://127.0.0.1:{running.port}"
+        assert RemotePolicy(url).point_mode == "track"
+        evaluate("remote", "mod", out_dir=tmp_path / "run", tasks="0", trials=1, progress=False,
+                 env_factory=fakes.make_env, episode_fn=fakes.run_episode,
+                 policy_kwargs={"url": url})
+    # planned with the server's mode (else the worker's check refuses the mismatch)
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["point_mode"] == "track"
+    with PolicyServer(fakes.FakePolicy(), port=0) as plain:
+        assert RemotePolicy(f"ws://127.0.0.1:{plain.port}").point_mode == "sample"

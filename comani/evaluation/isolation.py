@@ -379,7 +379,8 @@ def _child_answer(mode: str, request: Mapping[str, Any]) -> tuple[dict[str, Any]
 
     spec, kwargs = str(request["spec"]), dict(request.get("policy_kwargs") or {})
     if mode == "probe":
-        mode_declared = declared_point_mode(resolve(spec, POLICIES, "policy"))
+        mode_declared = declared_point_mode(resolve(spec, POLICIES, "policy"),
+                                            variant=request.get("variant"), **kwargs)
         found = (default_checkpoint(spec, request.get("variant"), suite=request["suite"],
                                     **kwargs) if request.get("default_checkpoint") else None)
         return {"point_mode": mode_declared, "default_checkpoint": found}, None

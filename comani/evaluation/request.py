@@ -158,7 +158,8 @@ class EvaluationRequest:
                 raise EvaluationError(f"could not read policy {self.policy!r}: {exc}") from None
         else:
             # unknown names fail here, listing the valid; the factory declares the point mode
-            point_mode = declared_point_mode(resolve(self.policy, POLICIES, "policy"))
+            point_mode = declared_point_mode(resolve(self.policy, POLICIES, "policy"),
+                                             variant=self.variant, **self.policy_kwargs)
             found = None
             if checkpoint is None:
                 found = default_checkpoint(self.policy, self.variant, suite=suite.value,
