@@ -174,7 +174,7 @@ def evaluate(
     """Evaluate a policy on a suite under the paper's protocol; resumable, parallel."""
     from rich.console import Console
 
-    use_device(device)
+    resolved_device = use_device(device)
 
     from cli.progress import evaluate_columns, rich_progress
     from comani.evaluation.request import EvaluationRequest
@@ -187,7 +187,8 @@ def evaluate(
         variant=variant, record=record, seed=seed, max_steps=max_steps, image_size=image_size,
         policy_kwargs=parse_policy_args(policy_arg or []), env_factory=env_factory,
         episode_fn=episode_fn, allow_leakage=allow_leakage,
-        allow_perception_mismatch=allow_perception_mismatch, policy_timeout=policy_timeout,
+        allow_perception_mismatch=allow_perception_mismatch, device=resolved_device,
+        policy_timeout=policy_timeout,
         perception=perception, isolate=isolate, envs_per_worker=envs_per_worker)
     summary = evaluate_request(
         request, progress=rich_progress(evaluate_columns) if progress else NoProgress)

@@ -330,6 +330,7 @@ def test_cli_evaluate_runs_and_resumes(tmp_path: Path) -> None:
     assert "6/6 episodes" in result.output and "ran 6" in result.output
     records = read_episodes(tmp_path / EPISODES_FILE)
     assert {(r["paper_index"], r["code_id"]) for r in records} == {(3, 5), (8, 4)}
+    assert {r["config"]["device"] for r in records} == {"cpu"}  # where the policy ran
     again = CliRunner().invoke(cli_app(), args)
     assert "ran 0, 6 already done" in again.output
 

@@ -145,6 +145,10 @@ class RunConfig:
     #: it was recorded were judged by version 1.
     checkers_version: str = identity_field(CHECKERS_VERSION, legacy="1")
     comani_version: str = __version__
+    #: The device the policy was asked to run on (``--device``), written only when chosen (so
+    #: records made without it stay as they were). Not identity: a run may resume on another
+    #: device, and each record says where its episode ran.
+    device: str | None = field(default=None, metadata={"write_default": False})
 
     @property
     def checkpoint_id(self) -> str | None:

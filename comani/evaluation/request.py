@@ -77,6 +77,9 @@ class EvaluationRequest:
     allow_leakage: bool = False
     #: Evaluate a model whose training points another perception version made (records say so).
     allow_perception_mismatch: bool = False
+    #: The torch device the policies were asked to use (``--device``, resolved), recorded in
+    #: run.json and every record; None when the caller did not choose (the policy's default).
+    device: str | None = None
     #: Seconds one ``reset``/``infer`` may take (None: no limit).
     policy_timeout: float | None = None
     #: A ``--perception`` spec (comani.sim.perception_spec), part of the run's identity.
@@ -178,7 +181,7 @@ class EvaluationRequest:
             checkpoint_sha256=sha, variant=self.variant, record=self.record,
             max_steps=self.max_steps, image_size=self.image_size,
             policy_kwargs=dict(self.policy_kwargs), perception=self.perception_name,
-            point_mode=point_mode)
+            point_mode=point_mode, device=self.device)
         return config, chosen, checkpoint
 
     def worker_config(self, config: RunConfig, checkpoint: str | None, out: Path
