@@ -14,7 +14,9 @@ along that direction, divided by the shift:
 
 The flow noise is re-seeded identically for both passes, so the difference is the shift's alone.
 Also reported: the same gain from the current frame's shift only (history as stored), which says
-whether the policy reads the present or the past. No simulator; results go to
+whether the policy reads the present or the past, and the grasp error at the close: the
+unshifted chunk's TCP target at the demonstrated close step against the demonstration's (height
+and horizontal distance, mm; open loop, from the stored history). No simulator; results go to
 ``benchmarks/results/object_following-<policy>-<time>.json``.
 
     python benchmarks/object_following.py --data datasets/mod.hdf5 --windows 48
@@ -89,10 +91,14 @@ def object_following(policy: Any, data: str | Path, windows: int = 48, shift: fl
     if not picks:
         raise SystemExit(f"{data}: no demo closes its gripper after step {lead_steps}")
     gains: dict[str, list[float]] = {"all_frames": [], "current_frame": []}
+    grasp_errors: list[np.ndarray] = []  # predicted - demonstrated TCP target at the close
     for n, item in enumerate(picks):
         sample = dataset[int(item)]
         subtask, first = window_subtask(dataset, sample)
         base = _predict(policy, sample, keys, subtask, first, history, seed + n)
+        demonstrated = np.asarray(sample["future"]["actions"], float)
+        if lead_steps < min(len(base), len(demonstrated)):
+            grasp_errors.append(base[lead_steps, :3] - demonstrated[lead_steps, :3])
         for direction in DIRECTIONS.values():
             for mode, span in (("all_frames", slice(None)), ("current_frame", slice(-1, None))):
                 moved = _predict(policy, _shifted(sample, shift * direction, span), keys,
@@ -102,8 +108,16 @@ def object_following(policy: Any, data: str | Path, windows: int = 48, shift: fl
     summary = {mode: {"mean": float(np.mean(v)), "median": float(np.median(v)),
                       "p10": float(np.percentile(v, 10)), "p90": float(np.percentile(v, 90))}
                for mode, v in gains.items()}
+    errors = np.array(grasp_errors).reshape(-1, 3)
+    grasp = ({"height_abs_mm_median": float(np.median(np.abs(errors[:, 2])) * 1e3),
+              "height_mm_mean": float(np.mean(errors[:, 2]) * 1e3),
+              "horizontal_mm_median": float(np.median(np.linalg.norm(errors[:, :2], axis=1))
+                                            * 1e3)}
+             if len(errors) else None)
     return {"windows": len(picks), "shift_m": shift, "lead_steps": lead_steps,
             "directions": list(DIRECTIONS), "gain": summary,
+            # the unshifted prediction at the demonstrated close against the demo's target
+            "grasp_error_at_close": grasp,
             "gains": {mode: [round(g, 4) for g in v] for mode, v in gains.items()}}
 
 
@@ -140,6 +154,12 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{args.policy} ({checkpoint}): object-following gain {gain['all_frames']['mean']:.2f} "
           f"(patient shifted {100 * args.shift:.0f} cm in all frames; current frame only: "
           f"{gain['current_frame']['mean']:.2f}) over {result['windows']} pre-grasp windows")
+    if result["grasp_error_at_close"]:
+        grasp = result["grasp_error_at_close"]
+        print(f"grasp target at the demonstrated close, against the demonstration's: height "
+              f"{grasp['height_abs_mm_median']:.1f} mm (median |dz|, mean dz "
+              f"{grasp['height_mm_mean']:+.1f}), horizontal {grasp['horizontal_mm_median']:.1f} "
+              "mm (median)")
     print(f"wrote {path}")
     return 0
 

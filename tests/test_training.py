@@ -335,3 +335,28 @@ def test_object_following_tells_a_follower_from_a_policy_that_ignores_the_points
     ignorer = object_following(_HoldPolicy(), act_file, windows=4, history=3, stride=2,
                                lead_steps=2)
     assert ignorer["gain"]["all_frames"]["mean"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_object_following_reports_the_grasp_target_error_at_the_close(act_file: Path) -> None:
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from object_following import object_following, pre_grasp_windows
+
+    from policies.common.dataset import WindowDataset
+
+    result = object_following(_HoldPolicy(), act_file, windows=4, history=3, stride=2,
+                              lead_steps=2)
+    dataset = WindowDataset(act_file, obs_keys=["eef_pos", "patient_points", "cam_extrinsics"],
+                            future_keys=("actions",), n_obs=3, obs_stride=2)
+    errors = []
+    for item in pre_grasp_windows(dataset, 2, 4, 0):  # the same windows, the same seed
+        sample = dataset[int(item)]
+        held = np.asarray(sample["obs"]["eef_pos"][-1], float)  # what the hold policy aims at
+        errors.append(held - np.asarray(sample["future"]["actions"], float)[2, :3])
+    errors = np.array(errors)
+    grasp = result["grasp_error_at_close"]
+    assert grasp["height_abs_mm_median"] == pytest.approx(
+        np.median(np.abs(errors[:, 2])) * 1e3)
+    assert grasp["horizontal_mm_median"] == pytest.approx(
+        np.median(np.linalg.norm(errors[:, :2], axis=1)) * 1e3)
