@@ -8,7 +8,7 @@
 # Every model gets the same recipe and budget: `small`, STEPS steps from scratch (default 6000,
 # about an hour on one core of the 2-core CPU machine), on the Mod ID data with
 # --exclude-ood-anywhere (the shipped models' rule). The full model is retrained at this budget
-# rather than compared with the shipped 12k-step one, so the rows differ only in the variant.
+# rather than compared with the shipped model (another budget), so the rows differ only in the variant.
 # Each step resumes: rerun the same command after an interruption.
 set -euo pipefail
 cd "$(dirname "$0")/.."
