@@ -232,6 +232,45 @@ def test_expert_runs_a_sequence_with_self_switching() -> None:
     assert result.success and result.ordered_prefix == 3, result.reason
 
 
+@pytest.mark.sim
+@pytest.mark.slow
+def test_expert_comes_back_in_after_setting_the_bowl_down_far_out() -> None:
+    """CoMani-Seq sequence 5, init 17 (ES; issue 14): "bowl right of the stove" was set down
+    with the TCP 0.78 m out, past the arm's reach, which over-extended the elbow; the approach
+    to the wine bottle then straightened it into its limit, stopped 20 cm short and the bottle
+    was never put on the wooden cabinet."""
+    pytest.importorskip("robosuite")
+    from comani.evaluation import run_episode
+    from comani.sim import make_env
+
+    with make_env(Suite.SEQ) as env:
+        result = run_episode(env, make_policy(), parse_task_ref("5", Suite.SEQ), 17)
+    assert result.ordered_prefix == 3 and result.success, result.reason
+
+
+def test_right_of_spot_keeps_the_tcp_within_reach() -> None:
+    """The "right of" spot keeps the TCP that sets the patient down within PLACE_MAX_REACH of
+    the base where the target leaves room: next to the stove of CoMani-Seq sequence 5, init 17,
+    the spot nearest the stove's middle put the bowl's far-rim pinch 0.78 m out (issue 14)."""
+    from comani.experts.grasps import ROBOT_BASE_XY, grasp_offset
+    from comani.experts.scripted import PLACE_MAX_REACH
+
+    poses = {Entity(name): Pose.from_list(pose) for name, pose in {
+        "bowl": [-0.2103, -0.3455, 0.7984, 0.9437, 0.0, 0.0, 0.3307],
+        "plate": [0.0282, -0.3031, 0.8025, 0.6124, 0.0, 0.0, 0.7906],
+        "stove": [-0.0664, 0.0106, 0.8199, 0.9998, 0.0, -0.0001, 0.0197],
+        "wooden_cabinet": [0.0409, 0.4075, 0.7951, 0.7137, -0.0008, 0.0008, 0.7004],
+        "cream_cheese": [0.0297, -0.4382, 0.8089, 0.9973, 0.0, 0.0, -0.0732],
+        "wine_bottle": [-0.2596, -0.1535, 0.7989, 0.6519, 0.0, 0.0, -0.7583],
+        "stove_knob": [-0.0664, 0.0106, 0.8199, 0.693, -0.0001, -0.0001, 0.7209],
+    }.items()}
+    spot = ScriptedExpert()._free_spot_right_of(poses, Entity.BOWL, Entity.STOVE)
+    tcp = spot + grasp_offset(Entity.BOWL)
+    assert np.linalg.norm(tcp - ROBOT_BASE_XY) <= PLACE_MAX_REACH + 1e-9
+    edge = box_corners(poses[Entity.STOVE], ENTITY_BOXES[Entity.STOVE])[:, 1].min()
+    assert edge - spot[1] >= THRESHOLDS.right_min_margin  # still right of the stove
+
+
 # ------------------------------------------------------------------------------------------------
 # The expert check's tables and the threshold margins (no simulator)
 # ------------------------------------------------------------------------------------------------

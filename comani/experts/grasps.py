@@ -114,6 +114,15 @@ def nominal_hang(patient: Entity) -> float:
     return GRASPS[patient].height - float(box.center[2] - box.half_extents[2])
 
 
+def grasp_offset(patient: Entity) -> np.ndarray:
+    """Where the TCP holds ``patient`` in the table plane, from its centre, to first order: a rim
+    pinch is ``rim_radius`` out towards ``RIM_GRASP_SIDE``; the other grasps are centred."""
+    spec = GRASPS[patient]
+    if not spec.rim_facets:
+        return np.zeros(2)
+    return spec.rim_radius * np.array([np.cos(RIM_GRASP_SIDE), np.sin(RIM_GRASP_SIDE)])
+
+
 def grasp_pose(obs: Mapping[str, Any], patient: Entity, held_at: tuple[np.ndarray, ...] = ()
                ) -> tuple[np.ndarray, float]:
     """The TCP position and top-down heading that grasp ``patient`` as ``GRASPS`` says. Of the

@@ -29,8 +29,10 @@ from comani.experts.grasps import (
     GRASPS,
     KNOB_ACROSS_AXIS,
     KNOB_HANDLE,
+    ROBOT_BASE_XY,
     closest_heading,
     footprint_clearance,
+    grasp_offset,
     grasp_pose,
     grip_heading,
     half_along,
@@ -90,6 +92,14 @@ CARRY_CORRIDOR = 0.06
 PLACE_DROP = 0.008
 #: "Right of" placement: distance from the target's right edge to the patient's near side.
 RIGHT_GAP = 0.03
+#: ... and the farthest the TCP should be from the robot's base (table plane) when it sets the
+#: patient down there: further out, lowering to the table stretches the elbow past the arm's
+#: longest reach (joint 4 past -0.47 rad, where the shoulder-wrist distance peaks at 0.719 m)
+#: into the over-extended branch. There any pull inwards straightens the elbow further, into
+#: its -0.07 rad limit, and the arm can no longer come back in: after "bowl right of the stove"
+#: set down 0.78 m out (CoMani-Seq sequence 5, init 17) the next approach stopped 20 cm short
+#: of the wine bottle for the rest of the budget (issue 14).
+PLACE_MAX_REACH = 0.74
 #: Rotations: how far to turn (the goal is >= 0.5 rad) and the cheese's lift while turning.
 TURN_ANGLE = 0.9
 TURN_STEPS = 36
@@ -270,11 +280,14 @@ class ScriptedExpert:
 
     def _free_spot_right_of(self, poses: dict[Entity, Pose], patient: Entity, target: Entity
                             ) -> np.ndarray:
-        """A table spot right of the target, level with it, clear of every other object."""
+        """A table spot right of the target, level with it, clear of every other object, and
+        one the arm reaches without stretching: the TCP within ``PLACE_MAX_REACH`` of the base
+        where it can be."""
         radius = float(np.linalg.norm(ENTITY_BOXES[patient].half_extents[:2]))
         corners = box_corners(poses[target], ENTITY_BOXES[target])
         edge, x_lo, x_hi = corners[:, 1].min(), corners[:, 0].min(), corners[:, 0].max()
         near_side = float(ENTITY_BOXES[patient].half_extents[:2].min())
+        held_at = grasp_offset(patient)  # where the TCP is, from the patient's centre
         others = [e for e in ENTITY_BOXES if e not in (patient, target)]
         best, best_score = None, -np.inf
         for gap in np.arange(RIGHT_GAP, 0.17, 0.01):
@@ -282,7 +295,9 @@ class ScriptedExpert:
             for x in np.linspace(x_lo - 0.04, x_hi + 0.04, 13):
                 clearance = min(footprint_clearance(np.array([x, y]), poses[e], ENTITY_BOXES[e])
                                 for e in others) - radius
-                score = min(clearance, 0.03) - 0.1 * abs(x - 0.5 * (x_lo + x_hi)) - 0.05 * gap
+                reach = float(np.linalg.norm(np.array([x, y]) + held_at - ROBOT_BASE_XY))
+                score = (min(clearance, 0.03) - 0.1 * abs(x - 0.5 * (x_lo + x_hi)) - 0.05 * gap
+                         - max(reach - PLACE_MAX_REACH, 0.0))
                 if score > best_score:
                     best, best_score = np.array([x, y]), score
         assert best is not None
