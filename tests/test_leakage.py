@@ -146,6 +146,11 @@ def test_a_dataset_inside_the_checkout_is_recorded_relative_to_it(tmp_path: Path
     assert provenance is not None
     assert provenance["datasets"] == [{"path": "datasets/mod.hdf5",
                                        "sha256": sha256_of(mod)}]
+    from policies.common.pack import write_pack
+
+    pack = write_pack([mod], tmp_path / "datasets" / "mod.pack.hdf5", text_encoder="fake")
+    assert [s["path"] for s in pack.sources] == ["datasets/mod.hdf5"]  # the pack's header too
+    assert dataset_provenance(_DemoDataset(pack.path))["datasets"] == provenance["datasets"]
 
 
 def test_every_checkpoint_records_its_training_tasks_and_data_hashes(tmp_path: Path) -> None:

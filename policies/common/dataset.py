@@ -36,6 +36,7 @@ from torch.utils.data import Dataset
 
 from comani.datagen.hdf5 import DemoMeta, recorded_perception
 from comani.errors import CoManiError, CoManiFileNotFoundError
+from comani.paths import portable_path
 from comani.protocol import ACTION_DIM
 from comani.tasks import PaperIndex, Split, Suite, get_task
 from comani.tasks.leakage import Graph, ood_anywhere
@@ -430,10 +431,10 @@ class WindowDataset(Dataset):
 
 
 def source_entry(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """How provenance names a training file: ``path``, ``sha256`` and, when the file records
-    it, ``perception_version`` (the evaluator refuses a model whose points were perceived by
-    another version than the one it evaluates with: comani.provenance)."""
-    entry: dict[str, Any] = {"path": str(path), "sha256": file_sha256(path)}
+    """How provenance and packs name a training file: ``path`` (relative to the checkout when
+    inside it), ``sha256`` and, when the file records it, ``perception_version`` (the
+    evaluator refuses a model whose points another perception version made: comani.provenance)."""
+    entry: dict[str, Any] = {"path": portable_path(path), "sha256": file_sha256(path)}
     version = recorded_perception(path).get("version")
     if isinstance(version, int):
         entry["perception_version"] = version

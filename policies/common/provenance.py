@@ -41,11 +41,13 @@ def dataset_provenance(dataset: Any, init_from: Mapping[str, Any] | None = None
         return None
     # a training pack names the HDF5 files it was packed from (WindowDataset.source_datasets)
     sources = getattr(dataset, "source_datasets", None)
+    # paths relative to the checkout, as records name checkpoints: a shipped model must not
+    # carry the trainer's home directory, and the hash identifies the file anyway
+    # (source_entry makes them so; packs written before it hold absolute paths)
     datasets = (sources() if callable(sources) else
-                [{"path": str(p), "sha256": sha256_of(p)} for p in paths])
-    # relative to the checkout, as records name checkpoints: a shipped model must not carry
-    # the trainer's home directory, and the hash identifies the file anyway
-    datasets = [{**d, "path": portable_path(d["path"])} for d in datasets]
+                [{"path": portable_path(p), "sha256": sha256_of(p)} for p in paths])
+    datasets = [{**d, "path": portable_path(d["path"])} if Path(d["path"]).is_absolute()
+                else dict(d) for d in datasets]
     own = {"trained_tasks": trained_tasks_from_demos(demos), "datasets": datasets}
     if init_from is None:
         return own
