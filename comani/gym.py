@@ -6,9 +6,11 @@ Importing this module registers one id per suite and paper index (``comani/Mod-0
 
 The episode is the benchmark's: :meth:`CoManiGymEnv.reset` loads matched initial state
 ``options["init_index"]`` (drawn from the seeded generator when absent), a step is one 20 Hz
-control step with the protocol's absolute 7-D action, and the episode ends the way
-:func:`comani.evaluation.rollout.run_episode` ends it — the goal held ``GOAL_HOLD_STEPS`` steps
-(``terminated``) or the step budget spent (``truncated``). A CoMani-Seq episode switches subtasks
+control step with the protocol's absolute 7-D action, and the episode *is* the evaluator's
+(:func:`comani.evaluation.rollout.play_episode`, each action answering its policy call as a
+one-action chunk), so it ends the way :func:`comani.evaluation.rollout.run_episode` ends it:
+the goal held ``GOAL_HOLD_STEPS`` steps (``terminated``) or the step budget spent
+(``truncated``). A CoMani-Seq episode switches subtasks
 the ES way: when a subtask's goal holds, the env releases, lifts and selects the next subtask, and
 ``info["subtask_switched"]`` tells the agent to reset its policy with ``info["subtask"]``.
 
@@ -86,8 +88,23 @@ ACTION_SPACE = spaces.Box(
 assert ACTION_SPACE.shape == (ACTION_DIM,)
 
 
+class _AgentDeclarations:
+    """What the episode loop reads of its policy: the agent's observation keys, absolute
+    control, no seeding (the agent is not a CoMani policy object)."""
+
+    control = "absolute"
+
+    def __init__(self, keys: frozenset[str]) -> None:
+        self.observation_keys = keys
+
+
 class CoManiGymEnv(gymnasium.Env):
-    """One CoMani task (atomic or a sequence) behind gymnasium's ``Env`` interface."""
+    """One CoMani task (atomic or a sequence) behind gymnasium's ``Env`` interface.
+
+    The episode is the evaluator's own loop (:func:`comani.evaluation.rollout.play_episode`),
+    driven by the agent: each ``step(action)`` answers the loop's policy call with a one-action
+    chunk, so goal holding, ES switching, the budget and the judgement are the benchmark's.
+    """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 20}
 
@@ -109,19 +126,15 @@ class CoManiGymEnv(gymnasium.Env):
         self.observation_space = observation_space(self._keys, len(POSED_ENTITIES),
                                                    self.image_size)
         self.action_space = ACTION_SPACE
-        self._trajectory: list[Any] = []
-        self._subtask_start = 0
+        self._episode: Any = None  # the running play_episode generator
         self._index = 0
-        self._tracker: Any = None
-        self._verdicts: list[Any] = []
-        self._done = True
+        self.init_index = 0
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: int | None = None,
               options: Mapping[str, Any] | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
         super().reset(seed=seed)
-        from comani.checkers import CompletionTracker
-        from comani.evaluation.rollout import GOAL_HOLD_STEPS
+        from comani.evaluation.rollout import play_episode
 
         env = self._sim()
         n_scenes = len(env.scene_set)
@@ -133,36 +146,33 @@ class CoManiGymEnv(gymnasium.Env):
             raise CoManiValueError(f"init_index {init_index} is outside 0..{n_scenes - 1} "
                                    f"({self.task.suite.title} has {n_scenes} initial scenes)")
         self.init_index = int(init_index)
-        obs = env.reset(self.task, self.init_index)
-        world = env.world_state()
-        self._trajectory = [world]
-        self._tracker = CompletionTracker(self.task.subtasks, env.geometry, world,
-                                          hold_steps=GOAL_HOLD_STEPS)
-        self._index, self._subtask_start, self._verdicts = 0, 0, []
-        self._done = False
-        return self._obs(obs), self._info(subtask_switched=True)
+        self._close_episode()
+        self._episode = play_episode(env, _AgentDeclarations(self._keys), self.task,
+                                     self.init_index, max_steps=self._budget)
+        self._index = -1
+        kind, value = self._advance(next(self._episode))
+        assert kind == "obs", "an episode asks for an action before it can end"
+        return self._obs(value), self._info(subtask_switched=True)
 
     def step(self, action: np.ndarray
              ) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]:
-        if self._done:
+        if self._episode is None:
             raise RuntimeError("the episode has ended: call reset() before step()")
-        from comani.evaluation.rollout import GOAL_HOLD_STEPS
-
-        obs = self._advance(action)
-        last = self._index == len(self.task.subtasks) - 1
-        held = self._tracker.holding_for(self._index) >= GOAL_HOLD_STEPS
-        switched = False
-        if held and not last:
-            obs = self._switch()
-            switched = True
-            held = False
-        terminated = held and last
-        truncated = not terminated and len(self._trajectory) - 1 >= self._budget
-        if not (terminated or truncated):
-            return self._obs(obs), 0.0, False, False, self._info(subtask_switched=switched)
-        self._done = True
-        info = self._info(subtask_switched=switched) | self._judgement()
-        return self._obs(obs), float(info["success"]), terminated, truncated, info
+        act = np.asarray(action, dtype=float)
+        if act.shape != (ACTION_DIM,):
+            raise CoManiValueError(f"an action is {ACTION_DIM} numbers (TCP position, axis-angle "
+                                   f"orientation, gripper), got shape {act.shape}")
+        index_before = self._index
+        kind, value = self._send({"actions": act[None]})
+        switched = self._index != index_before
+        if kind == "obs":
+            return self._obs(value), 0.0, False, False, self._info(subtask_switched=switched)
+        result = value  # the episode ended: the loop's own judgement
+        self._episode = None
+        terminated = bool(result.switches) and result.switches[-1].cause == "goal"
+        info = self._info(subtask_switched=switched) | self._judgement(result)
+        obs = self._env.observe(self._keys | PROPRIO_KEYS)
+        return self._obs(obs), float(info["success"]), terminated, not terminated, info
 
     def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array" or self._env is None:
@@ -170,6 +180,7 @@ class CoManiGymEnv(gymnasium.Env):
         return self._env.render(self.image_size, self.image_size)
 
     def close(self) -> None:
+        self._close_episode()
         if self._env is not None:
             self._env.close()
             self._env = None
@@ -180,56 +191,37 @@ class CoManiGymEnv(gymnasium.Env):
             from comani.sim.env import make_env
 
             self._env = make_env(self.task.suite, image_size=self.image_size)
-            self._env.set_observation_keys(self._keys)
         return self._env
 
-    def _advance(self, action: np.ndarray) -> dict[str, Any]:
-        obs, info = self._env.step(np.asarray(action, dtype=float))
-        self._trajectory.append(info["world"])
-        self._tracker.update(info["world"])
-        return obs
+    def _send(self, answer: Any) -> tuple[str, Any]:
+        """Answer the pending ``infer`` and run on (see :meth:`_advance`)."""
+        try:
+            return self._advance(self._episode.send(answer))
+        except StopIteration as stop:
+            return "result", stop.value
 
-    def _switch(self) -> dict[str, Any]:
-        """ES: judge the finished subtask, release and lift, ground the next one."""
-        from comani.evaluation.rollout import (
-            TRANSITION_LIFT_HEIGHT,
-            TRANSITION_LIFT_STEPS,
-            TRANSITION_RELEASE_STEPS,
-        )
-        from comani.experts.motion import release_and_lift
+    def _advance(self, call: Any) -> tuple[str, Any]:
+        """Run the episode to its next ``infer`` (``("obs", observation)``) or its end
+        (``("result", EpisodeResult)``); a ``reset`` call on the way is the next subtask."""
+        while call.method != "infer":
+            if call.method == "reset":
+                self._index += 1
+            try:
+                call = self._episode.send(None)
+            except StopIteration as stop:
+                return "result", stop.value
+        return "obs", call.args[0]
 
-        obs = self._env.observe(PROPRIO_KEYS)
-        for act in release_and_lift(obs, TRANSITION_RELEASE_STEPS, TRANSITION_LIFT_STEPS,
-                                    TRANSITION_LIFT_HEIGHT):
-            obs = self._advance(act)
-        self._close_subtask()
-        self._index += 1
-        self._subtask_start = len(self._trajectory) - 1
-        subtask = self.task.subtasks[self._index]
-        self._env.set_subtask(subtask)
-        self._tracker.start_subtask(self._index, self._trajectory[-1])
-        return self._env.observe(self._keys)
+    def _close_episode(self) -> None:
+        if self._episode is not None:
+            self._episode.close()
+            self._episode = None
 
-    def _close_subtask(self) -> None:
-        from comani.checkers import judge
-
-        segment = self._trajectory[self._subtask_start:]
-        self._verdicts.append(judge(self.task.subtasks[self._index], segment,
-                                    self._env.geometry))
-
-    def _judgement(self) -> dict[str, Any]:
-        """SR and ACSR exactly as the evaluator computes them."""
-        from comani.evaluation.rollout import episode_outcome
-
-        self._close_subtask()
-        summary = self._tracker.summary()
-        success, acsr = episode_outcome(self.task, summary, self._verdicts)
-        reason = "success" if acsr else next(
-            (v.reason for v in self._verdicts if not v.success),
-            "sequence ended before its last subtask")
-        return {"success": bool(success), "acsr": bool(acsr), "reason": reason,
-                "ordered_prefix": summary.ordered_prefix,
-                "verdicts": [v.to_dict() for v in self._verdicts]}
+    def _judgement(self, result: Any) -> dict[str, Any]:
+        """SR and ACSR exactly as the evaluator computes them (it is the evaluator's result)."""
+        return {"success": bool(result.success), "acsr": bool(result.acsr),
+                "reason": result.reason, "ordered_prefix": result.ordered_prefix,
+                "verdicts": [r.verdict.to_dict() for r in result.subtasks]}
 
     def _obs(self, obs: Mapping[str, Any]) -> dict[str, Any]:
         return {key: np.asarray(obs[key], dtype=space.dtype)

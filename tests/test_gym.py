@@ -99,3 +99,24 @@ def test_env_checker_and_vector_api():
         assert list(infos["init_index"]) == [1, 1]
     finally:
         vec.close()
+
+
+@pytest.mark.sim
+def test_a_gym_episode_is_the_evaluators_episode():
+    """The gym env drives the evaluator's own loop: the scripted expert's actions, fed one by
+    one, give the verdicts that `run_episode` gives for the same initial state."""
+    from comani.evaluation import run_episode
+    from comani.experts import make_policy
+    from comani.sim import make_env
+    from comani.tasks import parse_task_ref
+    from comani.tasks.vocabulary import Suite
+
+    env = gymnasium.make("comani/Mod-4-v0")
+    try:
+        _, terminated, info = _run_scripted(env, init_index=2)
+    finally:
+        env.close()
+    with make_env(Suite.MOD) as sim:
+        result = run_episode(sim, make_policy(), parse_task_ref("4", Suite.MOD), 2)
+    assert terminated and info["success"] == result.success
+    assert info["verdicts"] == [r.verdict.to_dict() for r in result.subtasks]
