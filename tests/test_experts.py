@@ -248,6 +248,36 @@ def test_expert_comes_back_in_after_setting_the_bowl_down_far_out() -> None:
     assert result.ordered_prefix == 3 and result.success, result.reason
 
 
+@pytest.mark.sim
+@pytest.mark.slow
+def test_expert_lets_go_of_the_bowl_on_the_plate_in_a_sequence() -> None:
+    """CoMani-Seq sequence 2, init 11 (ES; issue 14): "bowl on the plate" was let go ~3 mm
+    above the plate's floor, touching only the fingers; it stayed hooked on the outer finger as
+    they opened, was lifted 9 cm by the retreat and fell across the plate's rim, tilted 14.9
+    deg. Lowered on until the plate holds it, it settles flat (1.5 deg)."""
+    pytest.importorskip("robosuite")
+    from comani.evaluation import run_episode
+    from comani.sim import make_env
+
+    with make_env(Suite.SEQ) as env:
+        result = run_episode(env, make_policy(), parse_task_ref("2", Suite.SEQ), 11)
+    assert result.ordered_prefix == 3 and result.success, result.reason
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+@pytest.mark.parametrize("init", [23])
+def test_expert_sweeps_the_cream_cheese_right_of_the_stove(act_env, init: int) -> None:
+    """CoMani-Act task 6, init 23 (issue 14): the cream cheese's edge wedged between the closed
+    fingertips on a push along x (they spread from 1 to 5 mm), it was pushed on held between
+    them for 12% of its path, and the closed back-off tipped it onto its side. Caught at a
+    2 mm spread and let go, it is held for 2% and ends upright."""
+    from comani.evaluation import run_episode
+
+    result = run_episode(act_env, make_policy(), parse_task_ref("6", Suite.ACT), init)
+    assert result.success and result.acsr, result.reason
+
+
 def test_right_of_spot_keeps_the_tcp_within_reach() -> None:
     """The "right of" spot keeps the TCP that sets the patient down within PLACE_MAX_REACH of
     the base where the target leaves room: next to the stove of CoMani-Seq sequence 5, init 17,
@@ -407,3 +437,156 @@ def test_grasp_heading_counts_where_the_object_is_carried() -> None:
     assert np.cos(kept - turned) == pytest.approx(-1.0)
     assert abs(predicted_wrist_angle(obs, kept, far_right)) > WRIST_REPLAN_ANGLE
     assert max(abs(predicted_wrist_angle(obs, turned, p)) for p in (point[:2], far_right)) < 2.0
+
+
+# ------------------------------------------------------------------------------------------------
+# Kinematic stand-ins for the simulator (no physics engine): enough to drive the plans
+# ------------------------------------------------------------------------------------------------
+
+TABLE_Z = 0.8
+#: The plate stands on the table; a bowl's origin rests 2 mm below the table, and on the plate's
+#: dished floor 1.2 cm below the plate box's top (as measured in the simulator: bowl at 0.806
+#: over a plate at 0.8025 whose box top is 0.8185).
+PLATE_ORIGIN_Z = TABLE_Z + 0.0025
+BOWL_ON_TABLE_Z = TABLE_Z - 0.002
+BOWL_ON_PLATE_Z = PLATE_ORIGIN_Z + 0.0035
+
+
+class _ToyWorld:
+    """The TCP goes ``gain`` of the way to its command each step (at most ``speed``), the
+    fingers open or close 1 cm a step (a pushed object wedged between the closed fingers
+    spreads them by ``wedge`` a step). A closed pinch near the bowl's rim holds the bowl, which
+    follows the TCP until its support stops it (the plate's floor over the plate, else the
+    table) and then slips in the pinch; opening lets go. A pusher (a disc of the closed
+    fingers' half width at the TCP, low over the table) shoves a pushed object (a disc)."""
+
+    def __init__(self, poses: dict[Entity, Pose], eef: np.ndarray, speed: float = 0.02,
+                 pushed: Entity | None = None, pushed_radius: float = 0.03,
+                 gain: float = 0.6, wedge: float = 0.0) -> None:
+        from comani.experts.scripted import FINGER_HALF_WIDTH
+
+        self.poses = {e: Pose(p.pos.copy(), p.quat.copy()) for e, p in poses.items()}
+        self.eef = np.asarray(eef, dtype=float).copy()
+        self.rotation = TOP_DOWN
+        self.opening = 0.08
+        self.speed, self.gain = speed, gain
+        self.wedge, self.spread = wedge, 0.0  # closed fingers spread by ``wedge`` a push step
+        self.held: np.ndarray | None = None  # bowl origin minus TCP while pinched
+        self.pushed, self.pushed_radius = pushed, pushed_radius
+        self.finger = FINGER_HALF_WIDTH
+
+    def bowl_support(self) -> float:
+        bowl, plate = self.poses[Entity.BOWL].pos, self.poses[Entity.PLATE].pos
+        return BOWL_ON_PLATE_Z if np.linalg.norm(bowl[:2] - plate[:2]) < 0.05 else (
+            BOWL_ON_TABLE_Z)
+
+    def step(self, action: np.ndarray) -> None:
+        move = self.gain * (action[:3] - self.eef)
+        self.eef = self.eef + move * min(1.0, self.speed / max(np.linalg.norm(move), 1e-12))
+        self.rotation = Rotation.from_rotvec(action[3:6])
+        closing = action[6] > 0
+        if not closing:
+            self.spread = 0.0
+        self.opening = float(np.clip(self.opening + (-0.01 if closing else 0.01),
+                                     0.001 + self.spread, 0.08))
+        bowl = self.poses.get(Entity.BOWL)
+        if bowl is not None:
+            rim = np.linalg.norm(self.eef[:2] - bowl.pos[:2])
+            if closing and self.held is None and abs(rim - GRASPS[Entity.BOWL].rim_radius) < 0.01 \
+                    and abs(self.eef[2] - bowl.pos[2] - GRASPS[Entity.BOWL].height) < 0.01:
+                self.held = bowl.pos - self.eef
+            if not closing:
+                self.held = None
+            if self.held is not None:
+                self.opening = max(self.opening, 0.0035)
+                want = self.eef + self.held
+                if want[2] < self.bowl_support():  # supported: the pinch slips up the wall
+                    want[2] = self.bowl_support()
+                    self.held = want - self.eef
+                bowl.pos[:] = want
+            else:
+                bowl.pos[2] = self.bowl_support()
+        if self.pushed is not None and self.eef[2] < TABLE_Z + 0.03:
+            obj = self.poses[self.pushed].pos
+            gap = obj[:2] - self.eef[:2]
+            reach = self.pushed_radius + self.finger
+            if np.linalg.norm(gap) < reach:
+                obj[:2] = self.eef[:2] + gap / np.linalg.norm(gap) * reach
+                if closing and self.wedge:  # the object's edge wedges between the fingertips
+                    self.spread += self.wedge
+                    self.opening = 0.001 + self.spread
+
+    def obs(self) -> dict:
+        names = list(self.poses)
+        return {"object_names": [e.value for e in names],
+                "object_poses": [[*self.poses[e].pos, *self.poses[e].quat] for e in names],
+                "eef_pos": self.eef.copy(), "eef_quat": self.rotation.as_quat(scalar_first=True),
+                "gripper_opening": np.array([self.opening]), "joint_pos": HOME_WRIST_JOINTS,
+                "knob_angle": np.array([0.0])}
+
+
+def _drive(world: _ToyWorld, expert: ScriptedExpert, graph, steps: int = 3000):
+    """Run ``expert`` on ``graph`` in the toy world; yields (segment name, obs, chunk) per
+    chunk until the plan has finished."""
+    expert.reset(graph.instruction if hasattr(graph, "instruction") else "", graph)
+    for _ in range(steps):
+        obs = world.obs()
+        out = expert.infer(obs)
+        if out["progress"] >= 1.0:
+            return
+        yield expert.segments[-1].name, obs, out["actions"]
+        for action in out["actions"]:
+            world.step(action)
+
+
+def test_the_bowl_is_set_down_on_the_plate_before_it_is_let_go() -> None:
+    """CoMani-Seq sequence 2, inits 11 and 13 (issue 14): the put planned the release with the
+    bowl PLACE_DROP above the plate box's top, ~2 cm above the dished floor where it rests, so
+    it hung touching only the fingers; opening, it stayed hooked on the outer finger, was
+    dragged 3.4 cm with it and lifted 9 cm by the retreat, and fell across the plate's rim
+    (tilted 14.9 deg). The expert now lowers it on until its support holds it."""
+    task = parse_task_ref("12", Suite.MOD)  # Put the bowl on the plate.
+    graph = task.subtasks[0]
+    poses = _poses_far_except(bowl=(-0.06, 0.08), plate=(0.03, -0.30))
+    poses[Entity.BOWL].pos[2] = BOWL_ON_TABLE_Z
+    poses[Entity.PLATE].pos[2] = PLATE_ORIGIN_Z
+    world = _ToyWorld(poses, eef=np.array([-0.1, 0.0, 1.3]))
+    phases, above_rest = [], None
+    for name, obs, _chunk in _drive(world, make_policy(), graph):
+        phases.append(name)
+        if name == "release" and above_rest is None:
+            bowl = Pose.from_list(obs["object_poses"][obs["object_names"].index("bowl")])
+            above_rest = float(bowl.pos[2] - BOWL_ON_PLATE_Z)
+    assert "carry" in phases and above_rest is not None, phases
+    assert above_rest < 1e-3  # resting on the plate's floor when the fingers start to open
+    assert world.held is None and world.poses[Entity.BOWL].pos[2] == pytest.approx(
+        BOWL_ON_PLATE_Z)
+
+
+def test_a_wedged_object_is_let_go_before_the_pusher_backs_off() -> None:
+    """CoMani-Act task 6, init 23 (issue 14): on a push along x the cream cheese's edge wedged
+    between the closed fingertips (they spread from 1 to 5 mm): it was pushed on, held between
+    the fingers for 12% of its path (10% allowed), and the closed back-off dragged it onto its
+    side. A push whose fingers spread past PUSH_WEDGE_OPENING now ends there, and the fingers
+    open where they are before backing off."""
+    from comani.experts import scripted
+
+    task = parse_task_ref("6", Suite.ACT)  # Sweep the cream cheese to the right of the stove.
+    graph = task.subtasks[0]
+    poses = _poses_far_except(stove=(0.0, 0.10), cream_cheese=(-0.25, -0.05))
+    poses[Entity.CREAM_CHEESE].pos[2] = TABLE_Z + 0.009
+    world = _ToyWorld(poses, eef=np.array([-0.1, 0.0, 1.3]), pushed=Entity.CREAM_CHEESE,
+                      wedge=0.0005)
+    names, spread_pushing = [], []
+    for name, obs, _chunk in _drive(world, make_policy(), graph):
+        names.append(name)
+        if name == "push":
+            spread_pushing.append(float(obs["gripper_opening"][0]))
+        if len(names) > 1 and names[-2] == "let_go" and name != "let_go":
+            break
+    assert "let_go" in names, names
+    # caught within a chunk (PUSH_CHUNK steps) of spreading past the limit
+    assert max(spread_pushing) <= scripted.PUSH_WEDGE_OPENING + scripted.PUSH_CHUNK * 0.0005
+    first = names.index("let_go")
+    assert names[first - 1] == "push"
+    assert world.opening > 0.03  # the fingers opened where they were, before moving off

@@ -90,6 +90,18 @@ CARRY_CLEARANCE = 0.06
 CARRY_CORRIDOR = 0.06
 #: Height the object is dropped from when placed (its bottom above the support).
 PLACE_DROP = 0.008
+#: The release is planned with the patient's bottom PLACE_DROP above the target's box top, but
+#: the plate is a dish: a bowl rests on its floor, 1.2 cm below that top. The rim-pinched bowl
+#: hangs ~15 deg tilted, and in CoMani-Seq sequence 2, inits 11 and 13 (issue 14) its low edge
+#: still hung a few mm above the floor, touching nothing but the fingers: as they opened it
+#: stayed hooked on the outer one, was dragged 3.4 cm along with it, lifted 9 cm by the retreat
+#: and fell across the plate's rim, tilted 14.9 deg. So the bowl is lowered on, PRESS_STEP per
+#: step in chunks of PRESS_CHUNK, until it descends less than PRESS_FOLLOW of what the TCP did
+#: (its support holds it; in init 11 the plate met it 5 mm lower), at most PRESS_MAX further.
+PRESS_STEP = 0.002
+PRESS_CHUNK = 2
+PRESS_FOLLOW = 0.5
+PRESS_MAX = 0.03
 #: "Right of" placement: distance from the target's right edge to the patient's near side.
 RIGHT_GAP = 0.03
 #: ... and the farthest the TCP should be from the robot's base (table plane) when it sets the
@@ -123,6 +135,17 @@ PUSH_HOVER = 0.05
 PUSH_STALL_DISTANCE = 0.01
 PUSH_STALL_CHUNKS = 6
 PUSH_REPLANS = 2
+#: ... and so does one whose closed fingers (1 mm apart) have spread past this: the object's edge
+#: is wedged between the fingertips. Its fingers are then opened where they are, to let go of it,
+#: before backing off: CoMani-Act task 6, init 23 (issue 14) pushed the cream cheese on wedged
+#: for 5.5 cm (the fingers spread to 5 mm), past the checker's 10% held share, and the closed
+#: back-off dragged it onto its side. A wedged edge holds the fingers up (the TCP rode up to
+#: 1 cm above the leg's other pushes), so only a spread with the TCP above push height counts:
+#: fingertips that drag on the table spread too, with the TCP pressed below it (Act 5, init 0),
+#: and so do fingers that came down on another object's rim before the push (Act 5, init 10:
+#: the bowl's; only fingers closed when the leg began count); letting go there used up the
+#: re-plans. The cheese only (the bowl is pushed at its wall, 2.2 cm up).
+PUSH_WEDGE_OPENING = 0.002
 #: ... and so does one the object has slid this far off (sideways): pushed off-centre it turns
 #: and runs away from the pusher, which lags the controller and can no longer steer it back.
 PUSH_MAX_DRIFT = 0.05
@@ -194,6 +217,7 @@ class ScriptedExpert:
         self._phase = 0
         self._finished = False
         self._last_obs: Mapping[str, Any] | None = None
+        self._wedged = False
 
     # ------------------------------------------------------------------ Policy protocol
     def reset(self, instruction: str, graph: Subtask) -> None:
@@ -206,6 +230,7 @@ class ScriptedExpert:
         self._emitted = 0
         self._phase = 0
         self._finished = False
+        self._wedged = False
 
     def infer(self, obs: Mapping[str, Any]) -> dict[str, Any]:
         if self.graph is None:
@@ -411,11 +436,33 @@ class ScriptedExpert:
                                                 FINE_STEP)
         obs = yield from self._settle(obs, "lower", target, place + offset, heading,
                                       GRIPPER_CLOSED)
+        if GRASPS[patient].rim_facets:  # the bowl
+            obs = yield from self._lower_onto_support(obs, patient, target, place + offset,
+                                                      heading)
         release_at = np.asarray(obs["eef_pos"], dtype=float)
         obs = yield "release", target, hold(release_at, top_down(heading), GRIPPER_OPEN,
                                             GRIPPER_STEPS)
         yield "retreat", target, self._move(obs, _raised(release_at, APPROACH_HEIGHT),
                                             heading, GRIPPER_OPEN, FINE_STEP, careful_at="start")
+
+    def _lower_onto_support(self, obs: Mapping[str, Any], patient: Entity, target: Entity,
+                            goal: np.ndarray, heading: float) -> Generator:
+        """Keep lowering the held object, ``PRESS_STEP`` a step, until it stops following the
+        TCP down (its support holds it) or ``PRESS_MAX`` below ``goal``; returns the latest
+        observation. The planned release leaves the object ``PLACE_DROP`` above the target's
+        box top, which over the plate's dished floor is ~2 cm above where the bowl rests."""
+        for k in range(1, round(PRESS_MAX / (PRESS_STEP * PRESS_CHUNK)) + 1):
+            held_z = object_poses(obs)[patient].pos[2]
+            tcp_z = float(np.asarray(obs["eef_pos"])[2])
+            down = _raised(goal, -k * PRESS_STEP * PRESS_CHUNK)
+            obs = yield "lower", target, line(np.asarray(obs["eef_pos"], dtype=float), down,
+                                              top_down(heading), top_down(heading),
+                                              GRIPPER_CLOSED, PRESS_CHUNK)
+            dropped = held_z - object_poses(obs)[patient].pos[2]
+            tcp_dropped = tcp_z - float(np.asarray(obs["eef_pos"])[2])
+            if dropped < PRESS_FOLLOW * max(tcp_dropped, PRESS_STEP):
+                break
+        return obs
 
     def _rise_before_approach(self, obs: Mapping[str, Any], patient: Entity
                               ) -> np.ndarray | None:
@@ -500,6 +547,7 @@ class ScriptedExpert:
         leg = (leg_end - leg_start) / length
         history: list[float] = []
         self._last_obs = obs
+        closed_at_start = _opening(obs) <= PUSH_WEDGE_OPENING
         for _ in range(MAX_PUSH_CHUNKS):
             pose = object_poses(obs)[patient]
             along = float((pose.pos[:2] - leg_start) @ leg)
@@ -511,6 +559,11 @@ class ScriptedExpert:
                 return True
             off = pose.pos[:2] - leg_start - along * leg
             if np.linalg.norm(off) > PUSH_MAX_DRIFT:
+                return True
+            if (patient is Entity.CREAM_CHEESE and closed_at_start
+                    and _opening(obs) > PUSH_WEDGE_OPENING
+                    and float(np.asarray(obs["eef_pos"])[2]) > push_z):
+                self._wedged = True
                 return True
             # Pure pursuit: aim at a point on the leg a little ahead of the object, from a
             # pusher PUSH_LEAD past its near face, so the compliant controller keeps pushing.
@@ -570,10 +623,15 @@ class ScriptedExpert:
                     # object), then go round to behind the object for the new leg.
                     tcp = np.asarray(obs["eef_pos"], dtype=float)
                     last = backing if backing is not None else direction
+                    gripper = GRIPPER_CLOSED
+                    if self._wedged:  # let go of the wedged object first
+                        obs = yield "let_go", patient, hold(tcp, top_down(heading),
+                                                            GRIPPER_OPEN, GRIPPER_STEPS)
+                        self._wedged, gripper = False, GRIPPER_OPEN
                     if last is not None:
                         tcp = np.array([*(tcp[:2] - last * PUSH_BACKOFF), tcp[2]])
                         obs = yield "back_off", patient, self._move(obs, tcp, heading,
-                                                                    GRIPPER_CLOSED, FINE_STEP)
+                                                                    gripper, FINE_STEP)
                     backing = None
                     behind = np.array([*(leg_start - leg * reach), push_z])
                     obs = yield "rise", patient, self._move(
