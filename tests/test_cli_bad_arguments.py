@@ -23,6 +23,7 @@ BAD_INVOCATIONS = {
     "train": ["train", "--policy", "graphpoint", "--data", f"{MISSING}.hdf5"],
     "evaluate": ["evaluate", "--policy", "scripted", "--suite", "mod", "--image-size", "0"],
     "table": ["table", MISSING],
+    "failures": ["failures", MISSING],
     "replay": ["replay", f"{MISSING}.rrd", "--export", "x.mp4"],
     "bench": ["bench", "--suite", "bogus", "--fake"],
     "serve": ["serve", "--policy", "no_such_policy"],
