@@ -172,8 +172,10 @@ def test_a_sweep_by_carrying_just_above_the_table_is_rejected(act_env) -> None:
 
 
 def test_a_put_by_a_token_lift_is_rejected(act_env) -> None:
-    result, verdict = _run(act_env, TokenLiftThenPush(),
-                           "2")  # Put the cream cheese to the right of the plate.
+    # Put the cream cheese to the right of the plate; init 1: the push reaches the goal (init 0's
+    # right-of spot moved with the expert's reach limit, and the push now misses it)
+    result, verdict = _run(act_env, TokenLiftThenPush(), "2", init=1)
+    assert verdict.goal.ok, verdict.reason  # the shortcut reaches the goal ...
     assert verdict.action.values["max_rise_off_support"] > 0.05  # it was lifted ...
     assert verdict.action.values["carried"] >= 0.05  # ... and carried enough for the old rule
     assert not result.acsr and "pushed, not carried" in verdict.reason
