@@ -23,13 +23,10 @@ REPO = Path(__file__).resolve().parents[1]
 #: host name and no timestamp.
 MACHINE_DEPENDENT = frozenset({"wall_time"})
 
-#: (committed run, [(paper index, initial state)]): two Mod tasks and one Act task. The guard
-#: runs are small (`comani evaluate --policy scripted --suite mod --tasks 0,13 --trials 2 --out
-#: results/runs/scripted-guard-mod`, and `--suite act --tasks 0` for the other): remake them
-#: with the same command when the expert's behaviour changes on purpose.
+#: (committed run, [(paper index, initial state)]): two Mod tasks and one Act task.
 REPLAYED = [
-    ("scripted-guard-mod", "mod", [(0, 1), (13, 0)]),
-    ("scripted-guard-act", "act", [(0, 1)]),
+    ("scripted-mod", "mod", [(0, 1), (13, 0)]),
+    ("scripted-act", "act", [(0, 1)]),
 ]
 
 
