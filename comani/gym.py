@@ -89,10 +89,8 @@ assert ACTION_SPACE.shape == (ACTION_DIM,)
 
 
 class _AgentDeclarations:
-    """What the episode loop reads of its policy: the agent's observation keys, absolute
-    control, no seeding (the agent is not a CoMani policy object)."""
-
-    control = "absolute"
+    """What the episode loop reads of its policy: the agent's observation keys, and no
+    ``set_seed`` (the agent is not a CoMani policy object)."""
 
     def __init__(self, keys: frozenset[str]) -> None:
         self.observation_keys = keys

@@ -232,35 +232,28 @@ def test_expert_runs_a_sequence_with_self_switching() -> None:
     assert result.success and result.ordered_prefix == 3, result.reason
 
 
+#: CoMani-Seq episodes the expert once failed (ES; issue 14), as (sequence, init):
+#: - 5, 17: "bowl right of the stove" was set down with the TCP 0.78 m out, past the arm's
+#:   reach, which over-extended the elbow; the approach to the wine bottle then straightened it
+#:   into its limit, stopped 20 cm short and the bottle was never put on the wooden cabinet.
+#: - 2, 11: "bowl on the plate" was let go ~3 mm above the plate's floor, touching only the
+#:   fingers; it stayed hooked on the outer finger as they opened, was lifted 9 cm by the
+#:   retreat and fell across the plate's rim, tilted 14.9 deg. Lowered on until the plate holds
+#:   it, it settles flat (1.5 deg).
+SEQ_REGRESSIONS = [(5, 17), (2, 11)]
+
+
 @pytest.mark.sim
 @pytest.mark.slow
-def test_expert_comes_back_in_after_setting_the_bowl_down_far_out() -> None:
-    """CoMani-Seq sequence 5, init 17 (ES; issue 14): "bowl right of the stove" was set down
-    with the TCP 0.78 m out, past the arm's reach, which over-extended the elbow; the approach
-    to the wine bottle then straightened it into its limit, stopped 20 cm short and the bottle
-    was never put on the wooden cabinet."""
+@pytest.mark.parametrize(("sequence", "init"), SEQ_REGRESSIONS,
+                         ids=["far-release-seq5-init17", "bowl-on-plate-seq2-init11"])
+def test_expert_completes_the_sequences_it_once_failed(sequence: int, init: int) -> None:
     pytest.importorskip("robosuite")
     from comani.evaluation import run_episode
     from comani.sim import make_env
 
     with make_env(Suite.SEQ) as env:
-        result = run_episode(env, make_policy(), parse_task_ref("5", Suite.SEQ), 17)
-    assert result.ordered_prefix == 3 and result.success, result.reason
-
-
-@pytest.mark.sim
-@pytest.mark.slow
-def test_expert_lets_go_of_the_bowl_on_the_plate_in_a_sequence() -> None:
-    """CoMani-Seq sequence 2, init 11 (ES; issue 14): "bowl on the plate" was let go ~3 mm
-    above the plate's floor, touching only the fingers; it stayed hooked on the outer finger as
-    they opened, was lifted 9 cm by the retreat and fell across the plate's rim, tilted 14.9
-    deg. Lowered on until the plate holds it, it settles flat (1.5 deg)."""
-    pytest.importorskip("robosuite")
-    from comani.evaluation import run_episode
-    from comani.sim import make_env
-
-    with make_env(Suite.SEQ) as env:
-        result = run_episode(env, make_policy(), parse_task_ref("2", Suite.SEQ), 11)
+        result = run_episode(env, make_policy(), parse_task_ref(str(sequence), Suite.SEQ), init)
     assert result.ordered_prefix == 3 and result.success, result.reason
 
 

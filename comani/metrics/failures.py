@@ -51,11 +51,8 @@ def classify_failure(result: Mapping[str, Any]) -> tuple[str | None, str]:
         return None, ""
     thresholds = result.get("thresholds") or {}
     failing = next(((i, s) for i, s in enumerate(subtasks) if not s.get("success")), None)
-    if failing is None:
-        if not result.get("success"):
-            return UNDONE, reason_pattern(str(result.get("reason", "")))
-        failing = next(((i, s) for i, s in enumerate(subtasks) if not s.get("sr", True)),
-                       (len(subtasks) - 1, subtasks[-1] if subtasks else {}))
+    if failing is None:  # every step succeeded, yet the episode did not: a goal came undone
+        return UNDONE, reason_pattern(str(result.get("reason", "")))
     index, subtask = failing
     step = f"step {index + 1}: " if len(subtasks) > 1 else ""
     goal = subtask.get("goal") or {}
