@@ -15,16 +15,21 @@ DEVICE_HELP = ("cpu (default), cuda, cuda:N or auto (CUDA when available) for th
                "torch model; worker processes may share one GPU. Not part of the run's identity.")
 
 
-def use_device(device: str) -> str:
+def use_device(device: str | None) -> str | None:
     """Check ``--device`` and hand it to the policy factories in this process and its workers
-    (``$COMANI_DEVICE``; a device never changes which episodes a run holds)."""
+    (``$COMANI_DEVICE``; a device never changes which episodes a run holds).
+
+    Returns the resolved device when one was chosen, ``None`` when not (the policies' default,
+    the CPU): records name a device only when the command chose one, so a CLI run and an API
+    run of the same episodes write equal records.
+    """
     import os
 
     from policies.common.runtime import DEVICE_ENV, resolve_device
 
-    resolved = resolve_device(device)
+    resolved = resolve_device(device or "cpu")
     os.environ[DEVICE_ENV] = resolved
-    return resolved
+    return resolved if device is not None else None
 
 
 #: Built from the registry, so a newly registered policy is listed without editing this text.
@@ -117,7 +122,7 @@ def evaluate(
     progress: Annotated[
         bool, typer.Option("--progress/--no-progress", help="Show a progress bar.")
     ] = True,
-    device: Annotated[str, typer.Option("--device", help=DEVICE_HELP)] = "cpu",
+    device: Annotated[str | None, typer.Option("--device", help=DEVICE_HELP)] = None,
     policy_timeout: Annotated[
         float | None,
         typer.Option(
@@ -373,7 +378,7 @@ def bench(
             "call per batch, at each N given (e.g. 1,4,8), side by side.",
         ),
     ] = None,
-    device: Annotated[str, typer.Option("--device", help=DEVICE_HELP)] = "cpu",
+    device: Annotated[str | None, typer.Option("--device", help=DEVICE_HELP)] = None,
 ) -> None:
     """Episodes/min, env steps/s versus raw MuJoCo (no rendering), policy latency per call and
     what its observation costs (rendering and perception apart)."""
@@ -382,7 +387,7 @@ def bench(
         _load_benchmark("bench_policy").main(
             ["--configs", graphpoint_sizes, "--calls", str(calls), "--out", str(out),
              "--encoder-precision", encoder_precision, "--freeze", freeze,
-             "--device", resolved, "--train-steps", str(train_steps),
+             "--device", resolved or "cpu", "--train-steps", str(train_steps),
              "--train-precision", train_precision,
              *(["--batch-size", str(batch_size)] if batch_size else []),
              *(["--threads", str(threads)] if threads else [])])
@@ -423,7 +428,7 @@ def serve(
         list[str] | None,
         typer.Option("--policy-arg", help="Extra KEY=VALUE for the policy factory."),
     ] = None,
-    device: Annotated[str, typer.Option("--device", help=DEVICE_HELP)] = "cpu",
+    device: Annotated[str | None, typer.Option("--device", help=DEVICE_HELP)] = None,
 ) -> None:
     """Serve a CoMani policy over a websocket, for `comani evaluate --policy remote`.
 

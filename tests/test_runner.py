@@ -330,9 +330,21 @@ def test_cli_evaluate_runs_and_resumes(tmp_path: Path) -> None:
     assert "6/6 episodes" in result.output and "ran 6" in result.output
     records = read_episodes(tmp_path / EPISODES_FILE)
     assert {(r["paper_index"], r["code_id"]) for r in records} == {(3, 5), (8, 4)}
-    assert {r["config"]["device"] for r in records} == {"cpu"}  # where the policy ran
-    again = CliRunner().invoke(cli_app(), args)
-    assert "ran 0, 6 already done" in again.output
+    # No --device: the records say nothing of one, exactly as an API run's would.
+    assert not any("device" in r["config"] for r in records)
+    again = CliRunner().invoke(cli_app(), [*args, "--device", "cpu"])
+    assert "ran 0, 6 already done" in again.output  # a device is no part of the identity
+
+
+def test_cli_records_the_device_it_was_given(tmp_path: Path) -> None:
+    args = ["evaluate", "--policy", FAKE_POLICY, "--suite", "act", "--tasks", "3",
+            "--trials", "2", "--out", str(tmp_path), "--no-progress", "--device", "cpu",
+            "--env-factory", "comani.evaluation.fakes:make_env",
+            "--episode-fn", "comani.evaluation.fakes:run_episode"]
+    result = CliRunner().invoke(cli_app(), args)
+    assert result.exit_code == 0, result.output
+    records = read_episodes(tmp_path / EPISODES_FILE)
+    assert [r["config"]["device"] for r in records] == ["cpu", "cpu"]  # where the policy ran
 
 
 def test_cli_policy_args_are_parsed_as_json_when_possible() -> None:
