@@ -7,6 +7,7 @@ are shared with ``test_completion.py``.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import replace
 
@@ -137,9 +138,15 @@ def test_knob_turned_right_accepted() -> None:
     assert verdict.success, verdict.reason
 
 
+def at_rest(last: WorldState, steps: int = 2) -> list[WorldState]:
+    """``last`` held still for ``steps`` more steps (nothing touching the robot)."""
+    return [replace(last, step=last.step + 1 + k) for k in range(steps)]
+
+
 def test_cream_cheese_turned_right_accepted() -> None:
     cheese = Entity.CREAM_CHEESE
     traj = [state(k, quats={cheese: yaw_quat(a)}) for k, a in enumerate(np.linspace(0, 0.8, 9))]
+    traj += at_rest(traj[-1])
     verdict = judge(subtask("Rotate the cream cheese right."), traj, GEOMETRY)
     assert verdict.success, verdict.reason
     assert verdict.goal.values["yaw"] == pytest.approx(0.8)
@@ -372,6 +379,7 @@ def test_rotate_while_carrying_is_not_in_place() -> None:
     points = np.linspace(start, start + np.array([0.0, -0.14, 0.0]), 9)
     traj = [state(k, {CHEESE: p}, quats={CHEESE: yaw_quat(a)}, contacts={("cream_cheese", TABLE)})
             for k, (p, a) in enumerate(zip(points, np.linspace(0, 0.8, 9), strict=True))]
+    traj += at_rest(traj[-1])
     verdict = judge(subtask("Rotate the cream cheese right."), traj, GEOMETRY)
     assert verdict.goal.ok and not verdict.success
     assert "carried 0.140 m while turning" in verdict.reason and "in place" in verdict.reason
@@ -483,3 +491,132 @@ def test_world_state_round_trips_pinched_and_reads_old_records() -> None:
     assert WorldState.from_dict(data).pinched == {"bowl"}
     del data["pinched"]  # a record written before checkers version 2
     assert WorldState.from_dict(data).pinched == frozenset()
+
+
+# ------------------------------------------------------------------------------------------------
+# Checkers version 3: shortcut classes found by an audit of version 2
+# ------------------------------------------------------------------------------------------------
+
+def _tilted(theta: float, direction: float) -> np.ndarray:
+    """A pure tilt by ``theta`` about the horizontal axis at angle ``direction`` (no spin)."""
+    half = theta / 2
+    return np.array([math.cos(half), math.sin(half) * math.cos(direction),
+                     math.sin(half) * math.sin(direction), 0.0])
+
+
+def test_wobbling_the_tilt_in_circles_earns_no_turn() -> None:
+    """Lifted 1 cm and tilted 14 deg, the tilt's direction swung round three times, set back
+    level: the cheese ends as it started. Summing each step's own twist accumulated the
+    geometric phase, 3 x 2 pi (1 - cos 14 deg) = 0.56 rad, past the 0.5 rad goal."""
+    start = START[CHEESE]
+    up = start + np.array([0.0, 0.0, 0.01])
+    grip = {("cream_cheese", "gripper")}
+    quats = [_tilted(math.radians(14) * k / 10, 0.0) for k in range(11)]
+    quats += [_tilted(math.radians(14), 2 * math.pi * 3 * k / 180) for k in range(1, 181)]
+    quats += [_tilted(math.radians(14) * k / 10, 0.0) for k in range(9, -1, -1)]
+    traj = [state(0)] + [state(1 + k, {CHEESE: up}, {CHEESE: q}, grip)
+                         for k, q in enumerate(quats)]
+    traj.append(state(len(traj), contacts={("cream_cheese", TABLE)}))
+    traj += at_rest(traj[-1])
+    old_sum = sum(signed_yaw(a.poses[CHEESE], b.poses[CHEESE])
+                  for a, b in itertools.pairwise(traj))
+    assert old_sum > THRESHOLDS.rotate_min_yaw  # what version 2 read
+    verdict = judge(subtask("Rotate the cream cheese right."), traj, GEOMETRY)
+    assert not verdict.goal.ok and not verdict.success
+    assert verdict.action.values["yaw"] == pytest.approx(0.0, abs=1e-9)
+    assert "turned only" in verdict.action.reason
+
+
+def test_the_turn_keeps_counting_whole_revolutions() -> None:
+    """The unwrapped twist still tells 1.5 turns counter-clockwise from -0.5 turns."""
+    angles = np.linspace(0.0, 3 * math.pi, 61)
+    traj = [state(k, quats={CHEESE: yaw_quat(a)}) for k, a in enumerate(angles)]
+    traj += at_rest(traj[-1])
+    verdict = judge(subtask("Rotate the cream cheese right."), traj, GEOMETRY)
+    assert verdict.success, verdict.reason
+    assert verdict.action.values["yaw"] == pytest.approx(3 * math.pi)
+
+
+def test_a_cheese_turned_in_mid_air_is_not_rotated_until_let_go() -> None:
+    """Still in the gripper, or still spinning after the release: not yet rotated."""
+    graph = subtask("Rotate the cream cheese right.")
+    initial = state(0)
+    held = state(9, {CHEESE: START[CHEESE] + [0, 0, 0.01]}, {CHEESE: yaw_quat(0.8)},
+                 {("cream_cheese", "gripper")}, pinched={"cream_cheese"}, opening=0.04)
+    verdict = goal_satisfied(graph, held, GEOMETRY, initial=initial, previous=held, turned=0.8)
+    assert not verdict.ok and "still held" in verdict.reason
+    spinning = state(10, quats={CHEESE: yaw_quat(0.9)})
+    verdict = goal_satisfied(graph, spinning, GEOMETRY, initial=initial,
+                             previous=state(9, quats={CHEESE: yaw_quat(0.8)}), turned=0.9)
+    assert not verdict.ok and "still turning" in verdict.reason
+
+
+def test_a_throw_diluted_by_shaking_in_the_grip_is_not_a_put() -> None:
+    """Lift 4 cm, shake 2 cm to and fro in the fingers (path held and off the support), carry
+    6 cm, then let it fly 20 cm onto the goal: the shares of path passed it; the carry made in
+    the fingers is a quarter of the displacement."""
+    start = START[CHEESE]
+    up = start + np.array([0.0, 0.0, 0.04])
+    shaken = [up + np.array([0.02 * math.sin(math.pi * k / 2), -0.0015 * k, 0.0])
+              for k in range(40)]
+    path = held_path(CHEESE, [*np.linspace(start, up, 5), *shaken])
+    released = shaken[-1]
+    flight = [state(len(path) + 1 + k,
+                    {CHEESE: released + np.array([0.0, -0.02 * (k + 1), -0.003 * (k + 1)])})
+              for k in range(10)]
+    end = released + np.array([0.0, -0.2, -0.04])
+    traj = [state(0), *path, *flight, *released_at(CHEESE, end, len(path) + len(flight) + 1)]
+    verdict = judge(subtask("Put the cream cheese to the right of the plate."), traj,
+                    GEOMETRY).action
+    assert verdict.values["held_share_off_support"] >= THRESHOLDS.put_min_held_share  # v2 passed
+    assert not verdict.ok and "carried in the fingers" in verdict.reason
+    assert "thrown or pushed" in verdict.reason
+
+
+def test_a_sweep_diluted_by_jiggling_on_the_table_is_still_a_carry() -> None:
+    """170 steps of 1.5 cm to-and-fro pushing on the table, then a 20 cm carry 1 cm up in the
+    fingers: 93 % of the path on the support, but 95 % of the displacement off it."""
+    start = START[CHEESE]
+    pushing = {("cream_cheese", "gripper"), ("cream_cheese", TABLE)}
+    jiggle = [state(1 + k, {CHEESE: start + np.array([0.0, 0.015 * math.sin(math.pi * k / 2),
+                                                      0.0])}, contacts=pushing, opening=0.001)
+              for k in range(170)]
+    lifted = start + np.array([0.0, 0.0, 0.01])
+    carry = held_path(CHEESE, [lifted + np.array([0.0, -0.01 * k, 0.0]) for k in range(1, 21)],
+                      first_step=171)
+    end = start + np.array([0.0, -0.2, 0.0])
+    traj = [state(0), *jiggle, *carry, *released_at(CHEESE, end, 191)]
+    verdict = judge(subtask("Sweep the cream cheese to the right of the plate."), traj,
+                    GEOMETRY).action
+    assert not verdict.ok
+    assert "off its support" in verdict.reason and "not a sweep" in verdict.reason
+    assert verdict.values["support_share"] < THRESHOLDS.sweep_min_support_share
+
+
+def test_a_nan_pose_passes_no_rule() -> None:
+    """Every rule is a comparison and NaN compares False: a diverged state must fail."""
+    graph = subtask("Put the bowl on the plate.")
+    good = put_trajectory(Entity.BOWL, BOWL_ON_PLATE, support=Entity.PLATE.value)
+    nan_pose = Pose(np.full(3, np.nan), UPRIGHT)
+    broken = replace(good[-1], poses={**good[-1].poses, Entity.BOWL: nan_pose})
+    verdict = goal_satisfied(graph, broken, GEOMETRY, initial=good[0], previous=good[-2])
+    assert not verdict.ok and "not finite" in verdict.reason
+    in_the_middle = [*good[:5], replace(good[5], knob_angle=math.nan), *good[6:]]
+    episode = judge(graph, in_the_middle, GEOMETRY)
+    assert not episode.success and not episode.sr and "diverged" in episode.reason
+
+
+def test_upright_is_judged_against_the_episode_start_in_a_sequence() -> None:
+    """A bottle knocked over by an earlier subtask and put down lying: not put down upright,
+    though it lay so already when its own subtask began."""
+    bottle = Entity.WINE_BOTTLE
+    graph = subtask("Put the wine bottle to the right of the plate.")
+    lying = np.array([math.cos(0.6), math.sin(0.6), 0.0, 0.0])  # 69 deg about x
+    knocked = state(100, {bottle: np.array([-0.25, 0.15, 0.04])}, {bottle: lying},
+                    {("wine_bottle", TABLE)})
+    spot = np.array([0.0, -0.08, 0.04])
+    placed = state(200, {bottle: spot}, {bottle: lying}, {("wine_bottle", TABLE)})
+    assert goal_satisfied(graph, placed, GEOMETRY, initial=knocked, previous=placed).ok
+    verdict = goal_satisfied(graph, placed, GEOMETRY, initial=knocked, previous=placed,
+                             upright=state(0))
+    assert not verdict.ok and "not put down upright" in verdict.reason

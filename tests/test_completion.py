@@ -65,11 +65,13 @@ def test_out_of_order_completion_breaks_the_prefix() -> None:
 def test_rotation_reference_follows_the_active_subtask() -> None:
     cheese = Entity.CREAM_CHEESE
     tracker = CompletionTracker([subtask("Rotate the cream cheese right.")], GEOMETRY, state(0))
-    turned = state(1, quats={cheese: yaw_quat(0.7)})
-    tracker.update(turned)
+    tracker.update(state(1, quats={cheese: yaw_quat(0.7)}))
+    assert not tracker.holds(0) and "still turning" in tracker.verdict(0).reason
+    turned = state(2, quats={cheese: yaw_quat(0.7)})
+    tracker.update(turned)  # at rest now
     assert tracker.holds(0)
     tracker.start_subtask(0, turned)  # judged relative to a new start: no longer turned
-    tracker.update(state(2, quats={cheese: yaw_quat(0.7)}))
+    tracker.update(state(3, quats={cheese: yaw_quat(0.7)}))
     assert not tracker.holds(0)
     assert tracker.verdict(0).values["yaw"] == pytest.approx(0.0, abs=1e-9)
 
@@ -77,3 +79,22 @@ def test_rotation_reference_follows_the_active_subtask() -> None:
 def test_rejects_a_bad_hold() -> None:
     with pytest.raises(ValueError, match="hold_steps"):
         CompletionTracker(SEQUENCE, GEOMETRY, state(0), hold_steps=0)
+
+
+def test_sequence_acsr_needs_each_goal_met_when_its_segment_ended() -> None:
+    """A token put declared done (SS), its patient pushed into place during the next subtask:
+    the final conjunction holds and the action checker passed the token put, yet the subtask's
+    goal did not hold when its segment ended, so the sequence is no ACSR success."""
+    from comani.checkers import Verdict
+    from comani.checkers.completion import CompletionSummary
+    from comani.checkers.consistency import EpisodeVerdict
+    from comani.evaluation.rollout import episode_outcome
+    from comani.tasks import Suite, all_tasks
+
+    task = next(t for t in all_tasks() if t.suite is Suite.SEQ)
+    ok, missed = Verdict(True, "ok"), Verdict(False, "not there yet")
+    honest = [EpisodeVerdict(True, ok, ok, "ok")] * 3
+    token = [EpisodeVerdict(False, missed, ok, "goal not met"), *honest[1:]]
+    summary = CompletionSummary((1, 2, 3), (1, 2, 3), (0, 1, 2), 3, (ok, ok, ok))
+    assert episode_outcome(task, summary, honest) == (True, True)
+    assert episode_outcome(task, summary, token) == (True, False)

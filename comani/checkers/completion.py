@@ -17,7 +17,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
-from comani.checkers.predicates import Verdict, goal_satisfied, signed_yaw
+from comani.checkers.predicates import TwistAccumulator, Verdict, goal_satisfied
 from comani.checkers.thresholds import THRESHOLDS, Thresholds
 from comani.sim.state import EntityGeometry, WorldState
 from comani.tasks.registry import Subtask
@@ -67,10 +67,13 @@ class CompletionTracker:
         n = len(self.subtasks)
         #: Reference state per subtask (rotation goals are relative to it).
         self._reference = [initial] * n
-        #: Per subtask that rotates an object: its yaw integrated step by step since the
-        #: reference (None for the others), so a large turn the wrong way never wraps to "right".
-        self._turned: list[float | None] = [
-            0.0 if s.action is Action.ROTATE and s.patient is not Entity.STOVE_KNOB else None
+        #: The episode's first state: where every patient stood upright.
+        self._upright = initial
+        #: Per subtask that rotates an object: its twist since the reference, unwrapped step by
+        #: step (None for the others), so a large turn the wrong way never wraps to "right".
+        self._turned: list[TwistAccumulator | None] = [
+            TwistAccumulator(initial.poses[s.patient])
+            if s.action is Action.ROTATE and s.patient is not Entity.STOVE_KNOB else None
             for s in self.subtasks]
         self._previous: WorldState | None = initial
         self._streak = [0] * n
@@ -83,19 +86,17 @@ class CompletionTracker:
         """Make ``state`` the reference of subtask ``index`` (when it becomes active)."""
         self._reference[index] = state
         if self._turned[index] is not None:
-            self._turned[index] = 0.0
+            self._turned[index] = TwistAccumulator(state.poses[self.subtasks[index].patient])
 
     def update(self, state: WorldState) -> list[int]:
         """Judge every goal on ``state``; return the subtasks that completed at this step."""
         newly = []
         for i, subtask in enumerate(self.subtasks):
-            turned = self._turned[i]
-            if turned is not None and self._previous is not None:
-                turned += signed_yaw(self._previous.poses[subtask.patient],
-                                     state.poses[subtask.patient])
-                self._turned[i] = turned
+            twist = self._turned[i]
+            turned = twist.update(state.poses[subtask.patient]) if twist is not None else None
             verdict = goal_satisfied(subtask, state, self.geometry, initial=self._reference[i],
-                                     previous=self._previous, th=self.th, turned=turned)
+                                     previous=self._previous, th=self.th, turned=turned,
+                                     upright=self._upright)
             self._verdicts[i] = verdict
             self._streak[i] = self._streak[i] + 1 if verdict.ok else 0
             if verdict.ok and self._first_held[i] is None:

@@ -4,7 +4,7 @@ CoMani-Act pairs put and sweep on the same object, target and goal, so the final
 cannot tell them apart; ACSR also requires the trajectory to show what the action physically is:
 a put carries (lifted, held between the fingers, mostly off its support), a sweep pushes (in
 contact with its support and the gripper, not held), a rotation turns the instructed way in place
-(the signed angle integrated over the episode). These are pure
+(the twist since the start, unwrapped step by step). These are pure
 functions of a recorded ``list[WorldState]`` and the collision geometry.
 """
 
@@ -22,6 +22,7 @@ from comani.checkers.predicates import (
     Verdict,
     goal_satisfied,
     integrated_yaw,
+    non_finite,
     tilt,
 )
 from comani.checkers.thresholds import THRESHOLDS, Thresholds
@@ -127,7 +128,8 @@ def put_consistent(trajectory: Sequence[WorldState], patient: Entity,
                    th: Thresholds = THRESHOLDS) -> Verdict:
     """A put carries: lifted clear of its support by ``put_min_lift`` and carried
     ``put_min_carry`` while up; most of its path (``put_min_carried_share``) off the support and
-    held between the fingers, and little of it (``put_max_slide``) sliding along the support."""
+    held between the fingers, little of it (``put_max_slide``) sliding along the support, and
+    most of its net displacement (``put_min_held_carry_share``) made lifted in the fingers."""
     rise = _rise(trajectory, patient)
     supports = _initial_supports(trajectory, patient)
     off_support = np.array([not any(s.touching(patient, sup) for sup in supports)
@@ -142,9 +144,20 @@ def put_consistent(trajectory: Sequence[WorldState], patient: Entity,
     held_share = path.covered(off & path.held) / off_length if off_length > 0 else 0.0
     carried = _horizontal(trajectory[lifted[0]], trajectory[lifted[-1]], patient) \
         if lifted.size else 0.0
+    # Carried in the fingers: from the first to the last state lifted, off the support *and*
+    # held. Net distances, against the net displacement: shaking the object in the air while
+    # held adds path, not carry, so it cannot dilute a throw or a push on top of the target.
+    held_states = np.array([patient.value in s.pinched
+                            and s.gripper_opening >= th.grasp_min_opening for s in trajectory])
+    held_lifted = np.flatnonzero(off_support & (rise >= th.put_min_lift) & held_states)
+    held_carry = _horizontal(trajectory[held_lifted[0]], trajectory[held_lifted[-1]], patient) \
+        if held_lifted.size else 0.0
+    displacement = _horizontal(trajectory[0], trajectory[-1], patient)
+    held_carry_share = held_carry / displacement if displacement > 0 else 1.0
     values = {"max_rise_off_support": clear_rise, "max_rise": float(rise.max()),
               "carried": carried, "path": path.total, "carried_share": carried_share,
-              "slide": slide, "held_share_off_support": held_share}
+              "slide": slide, "held_share_off_support": held_share, "held_carry": held_carry,
+              "displacement": displacement, "held_carry_share": held_carry_share}
     if lifted.size == 0:
         return Verdict(False, f"{patient.phrase} was never lifted clear of its support "
                               f"(rose {clear_rise:.3f} m off it, need {th.put_min_lift}): "
@@ -165,6 +178,11 @@ def put_consistent(trajectory: Sequence[WorldState], patient: Entity,
                               f"{held_share:.0%} of its {off_length:.3f} m off its support "
                               f"(need {th.put_min_held_share:.0%}): thrown or knocked, not "
                               "carried", values)
+    if held_carry_share < th.put_min_held_carry_share:
+        return Verdict(False, f"{patient.phrase} was carried in the fingers {held_carry:.3f} m "
+                              f"of its {displacement:.3f} m displacement ({held_carry_share:.0%}, "
+                              f"need {th.put_min_held_carry_share:.0%}): the rest was thrown or "
+                              "pushed, not carried", values)
     return Verdict(True, f"{patient.phrase} lifted {clear_rise:.3f} m and carried "
                          f"{carried:.3f} m", values)
 
@@ -172,31 +190,36 @@ def put_consistent(trajectory: Sequence[WorldState], patient: Entity,
 def sweep_consistent(trajectory: Sequence[WorldState], patient: Entity,
                      th: Thresholds = THRESHOLDS) -> Verdict:
     """A sweep pushes the patient along its support: it never rises more than
-    ``sweep_max_lift``, stays in contact with the support for ``sweep_min_support_share`` of its
-    path, is not held between the fingers (``sweep_max_held_share``), is moved in contact with
-    the gripper (``sweep_min_pushed_share``) and ends ``sweep_min_push`` from its start."""
+    ``sweep_max_lift``, makes ``sweep_min_support_share`` of its displacement in contact with
+    the support and at most ``sweep_max_held_share`` held between the fingers, is moved in
+    contact with the gripper (``sweep_min_pushed_share`` of its path) and ends
+    ``sweep_min_push`` from its start."""
     rise = _rise(trajectory, patient)
     pushed = _horizontal(trajectory[0], trajectory[-1], patient)
     path = _path(trajectory, patient, th)
-    support_share = path.share(path.on_support)
-    held_share = path.share(path.held)
+    # Off the support and held are measured as net displacements (each run of such steps from
+    # its first state to its last) against the net displacement: back-and-forth pushing on the
+    # table adds path, so path shares could be diluted until a carry or a drag fit under them.
+    off_support = path.net(~path.on_support)
+    held = path.net(path.held)
+    support_share = 1.0 - off_support / pushed if pushed > 0 else 1.0
+    held_share = held / pushed if pushed > 0 else 0.0
     pushed_share = path.share(path.pushed)
     values = {"max_rise": float(rise.max()), "pushed": pushed, "path": path.total,
               "support_share": support_share, "held_share": held_share,
-              "pushed_share": pushed_share}
-    if path.total > 0 and support_share < th.sweep_min_support_share:
-        off = path.covered(~path.on_support)
-        return Verdict(False, f"{patient.phrase} was carried {off:.3f} m of its "
-                              f"{path.total:.3f} m path off its support ({1 - support_share:.0%}"
-                              f", max {1 - th.sweep_min_support_share:.0%}): not a sweep",
-                       values)
+              "pushed_share": pushed_share, "off_support": off_support, "held": held}
+    if support_share < th.sweep_min_support_share:
+        return Verdict(False, f"{patient.phrase} was carried {off_support:.3f} m of its "
+                              f"{pushed:.3f} m displacement off its support "
+                              f"({1 - support_share:.0%}, max "
+                              f"{1 - th.sweep_min_support_share:.0%}): not a sweep", values)
     if rise.max() > th.sweep_max_lift:
         step = trajectory[int(rise.argmax())].step
         return Verdict(False, f"{patient.phrase} was lifted {rise.max():.3f} m at step {step} "
                               f"(max {th.sweep_max_lift}): carried, not swept", values)
     if held_share > th.sweep_max_held_share:
         return Verdict(False, f"{patient.phrase} was held between the fingers for "
-                              f"{path.covered(path.held):.3f} m of its {path.total:.3f} m path "
+                              f"{held:.3f} m of its {pushed:.3f} m displacement "
                               f"({held_share:.0%}, max {th.sweep_max_held_share:.0%}): dragged "
                               "in a grasp, not a sweep", values)
     if pushed < th.sweep_min_push:
@@ -267,16 +290,27 @@ def action_consistent(subtask: Subtask, trajectory: Sequence[WorldState],
 
 
 def judge(subtask: Subtask, trajectory: Sequence[WorldState],
-          geometry: Mapping[Entity, EntityGeometry], th: Thresholds = THRESHOLDS
-          ) -> EpisodeVerdict:
-    """Final goal (on the last state, relative to the first) and action consistency."""
+          geometry: Mapping[Entity, EntityGeometry], th: Thresholds = THRESHOLDS,
+          upright: WorldState | None = None) -> EpisodeVerdict:
+    """Final goal (on the last state, relative to the first) and action consistency.
+
+    ``upright``: the state in which the patient stood upright when that is not the trajectory's
+    first (in a sequence, the episode's first state: :func:`goal_satisfied`). A trajectory with
+    a NaN or infinite value anywhere is judged a failure of both.
+    """
     if not trajectory:
         raise ValueError("cannot judge an empty trajectory: record at least the reset state")
+    for state in trajectory:
+        broken = non_finite(state)
+        if broken:
+            failed = Verdict(False, f"{broken} is not finite at step {state.step}: the "
+                                    "simulation diverged")
+            return EpisodeVerdict(False, failed, failed, f"goal not met: {failed.reason}")
     previous = trajectory[-2] if len(trajectory) > 1 else None
     turned = integrated_yaw(trajectory, subtask.patient) \
         if subtask.action is Action.ROTATE and subtask.patient is not Entity.STOVE_KNOB else None
     goal = goal_satisfied(subtask, trajectory[-1], geometry, initial=trajectory[0],
-                          previous=previous, th=th, turned=turned)
+                          previous=previous, th=th, turned=turned, upright=upright)
     action = action_consistent(subtask, trajectory, th)
     success = goal.ok and action.ok
     if success:

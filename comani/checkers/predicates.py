@@ -8,7 +8,6 @@ carries the measured numbers, because "failed" alone cannot be debugged from a r
 
 from __future__ import annotations
 
-import itertools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -73,6 +72,53 @@ def tilt(initial: Pose, current: Pose) -> float:
     """Angle between the body axis that was vertical at the start and world +z now."""
     r = relative_rotation(initial, current)
     return math.acos(float(np.clip(r[2, 2], -1.0, 1.0)))
+
+
+#: Beyond this tilt from the reference the twist about +z is ill-defined (it flips near a half
+#: turn of tilt), so a path that tilted further falls back to the final pose's wrapped twist.
+YAW_MAX_DEFINED_TILT = math.pi / 2
+
+
+class TwistAccumulator:
+    """The turn about world +z since a reference pose, unwrapped step by step.
+
+    Each step's twist is taken relative to the *reference* (swing-twist split of the rotation
+    from the reference), and consecutive twists are unwrapped, so a large turn never wraps
+    (5.6 rad clockwise reads -5.6) and the answer depends only on where the object ended up and
+    how many times it went round: wobbling the tilt direction in circles without spinning the
+    object reads 0, where summing each step's own twist would accumulate the geometric phase
+    (2 pi (1 - cos tilt) per loop).
+    """
+
+    def __init__(self, reference: Pose) -> None:
+        self.reference = reference
+        self._twist = 0.0  # the last step's twist, in (-pi, pi]
+        self._unwrapped = 0.0
+        self._defined = True
+
+    def update(self, pose: Pose) -> float:
+        twist = signed_yaw(self.reference, pose)
+        if tilt(self.reference, pose) > YAW_MAX_DEFINED_TILT:
+            self._defined = False
+        self._unwrapped += math.remainder(twist - self._twist, 2.0 * math.pi)
+        self._twist = twist
+        return self.value
+
+    @property
+    def value(self) -> float:
+        return self._unwrapped if self._defined else self._twist
+
+
+def non_finite(state: WorldState) -> str | None:
+    """What in ``state`` is NaN or infinite (a diverged simulation), or None: every rule is a
+    comparison, and a comparison with NaN is False, so a NaN pose would pass them all."""
+    for entity, pose in state.poses.items():
+        if not (np.all(np.isfinite(pose.pos)) and np.all(np.isfinite(pose.quat))):
+            return f"the {entity.phrase}'s pose"
+    if not (math.isfinite(state.knob_angle) and math.isfinite(state.gripper_opening)
+            and np.all(np.isfinite(state.eef.pos))):
+        return "the knob angle, gripper opening or gripper pose"
+    return None
 
 
 def _require(geometry: Mapping[Entity, EntityGeometry], state: WorldState, *entities: Entity
@@ -140,13 +186,15 @@ def _referred_as_instructed(patient: Entity, target: Entity, state: WorldState,
 
 
 def _released_and_resting(patient: Entity, state: WorldState, previous: WorldState | None,
-                          initial: WorldState | None, th: Thresholds,
+                          upright: WorldState | None, th: Thresholds,
                           values: dict[str, float]) -> str | None:
-    """The shared tail of the placement goals; returns the failing condition, or None."""
+    """The shared tail of the placement goals (and of rotating an object): released, put down
+    upright (given ``upright``, a state in which the patient stood upright) and at rest;
+    returns the failing condition, or None."""
     if state.touched_by_robot(patient):
         return f"{patient.phrase} is still held by (or touching) the gripper"
-    if initial is not None and patient in initial.poses:
-        tipped = tilt(initial.poses[patient], state.poses[patient])
+    if upright is not None and patient in upright.poses:
+        tipped = tilt(upright.poses[patient], state.poses[patient])
         values["tilt"] = tipped
         if tipped > th.place_max_tilt:
             return (f"{patient.phrase} is tilted {math.degrees(tipped):.1f} deg (max "
@@ -170,11 +218,12 @@ def _released_and_resting(patient: Entity, state: WorldState, previous: WorldSta
 
 def on(patient: Entity, target: Entity, state: WorldState,
        geometry: Mapping[Entity, EntityGeometry], previous: WorldState | None = None,
-       th: Thresholds = THRESHOLDS, initial: WorldState | None = None) -> Verdict:
+       th: Thresholds = THRESHOLDS, initial: WorldState | None = None,
+       upright: WorldState | None = None) -> Verdict:
     """The patient rests on the target's top surface: above the target (not under it), its
     bottom near the target's top, its centre over the target's top footprint, touching it and
-    not the table, released, upright and at rest; and (given ``initial``) brought there, not the
-    target brought to it."""
+    not the table, released, upright (relative to ``upright``, else ``initial``) and at rest; and
+    (given ``initial``) brought there, not the target brought to it."""
     _require(geometry, state, patient, target)
     p_pose, t_pose = state.poses[patient], state.poses[target]
     p_geom, t_geom = geometry[patient], geometry[target]
@@ -212,7 +261,8 @@ def on(patient: Entity, target: Entity, state: WorldState,
         return Verdict(False, f"{patient.phrase} touches the table: it does not rest on the "
                               f"{target.phrase}", values)
     failure = (_referred_as_instructed(patient, target, state, geometry, initial, th, values)
-               or _released_and_resting(patient, state, previous, initial, th, values))
+               or _released_and_resting(patient, state, previous, upright or initial, th,
+                                        values))
     if failure:
         return Verdict(False, failure, values)
     return Verdict(True, f"{patient.phrase} rests on the {target.phrase}", values)
@@ -220,11 +270,12 @@ def on(patient: Entity, target: Entity, state: WorldState,
 
 def right_of(patient: Entity, target: Entity, state: WorldState,
              geometry: Mapping[Entity, EntityGeometry], previous: WorldState | None = None,
-             th: Thresholds = THRESHOLDS, initial: WorldState | None = None) -> Verdict:
+             th: Thresholds = THRESHOLDS, initial: WorldState | None = None,
+             upright: WorldState | None = None) -> Verdict:
     """The patient rests on the table to the right (-y) of the target: its centre beyond the
     target's right edge by a margin but within a maximum distance, roughly level in x, touching
-    the table, released, upright and at rest; and (given ``initial``) brought there, not the
-    target brought to it."""
+    the table, released, upright (relative to ``upright``, else ``initial``) and at rest; and
+    (given ``initial``) brought there, not the target brought to it."""
     _require(geometry, state, patient, target)
     centre = box_center(state.poses[patient], geometry[patient])
     t_corners = box_corners(state.poses[target], geometry[target])
@@ -247,7 +298,8 @@ def right_of(patient: Entity, target: Entity, state: WorldState,
     if not state.touching(patient, TABLE):
         return Verdict(False, f"{patient.phrase} is not resting on the table", values)
     failure = (_referred_as_instructed(patient, target, state, geometry, initial, th, values)
-               or _released_and_resting(patient, state, previous, initial, th, values))
+               or _released_and_resting(patient, state, previous, upright or initial, th,
+                                        values))
     if failure:
         return Verdict(False, failure, values)
     return Verdict(True, f"{patient.phrase} rests right of the {target.phrase}", values)
@@ -264,11 +316,13 @@ def knob_turned_right(state: WorldState, th: Thresholds = THRESHOLDS) -> Verdict
 
 
 def object_turned_right(patient: Entity, state: WorldState, initial: WorldState,
-                        th: Thresholds = THRESHOLDS, turned: float | None = None) -> Verdict:
-    """The object turned counter-clockwise (about +z, from above) by at least the threshold and
-    is not tilted beyond the maximum. ``turned`` is the signed yaw integrated step by step since
-    ``initial`` (a 5.6 rad clockwise turn is -5.6, not +0.7); without it the wrapped difference
-    between the two poses is used."""
+                        th: Thresholds = THRESHOLDS, turned: float | None = None,
+                        previous: WorldState | None = None) -> Verdict:
+    """The object turned counter-clockwise (about +z, from above) by at least the threshold, is
+    not tilted beyond the maximum, and was let go and is at rest (a cheese turned in mid-air, or
+    still spinning, has not been rotated yet). ``turned`` is the twist since ``initial``
+    unwrapped step by step (:func:`integrated_yaw`: a 5.6 rad clockwise turn is -5.6, not
+    +0.7); without it the wrapped difference between the two poses is used."""
     yaw = signed_yaw(initial.poses[patient], state.poses[patient]) if turned is None else turned
     tipped = tilt(initial.poses[patient], state.poses[patient])
     values = {"yaw": yaw, "tilt": tipped}
@@ -279,27 +333,44 @@ def object_turned_right(patient: Entity, state: WorldState, initial: WorldState,
         way = " (turned the wrong way)" if yaw < -th.turn_noise else ""
         return Verdict(False, f"{patient.phrase} yaw {yaw:+.2f} rad, needs >= "
                               f"{th.rotate_min_yaw}{way}", values)
+    failure = _released_and_resting(patient, state, previous, None, th, values)
+    if failure:
+        return Verdict(False, failure, values)
     return Verdict(True, f"{patient.phrase} turned {yaw:.2f} rad counter-clockwise", values)
 
 
 def integrated_yaw(trajectory: Sequence[WorldState], entity: Entity) -> float:
-    """Signed yaw about +z summed over consecutive steps: no wrap-around, whatever the turn."""
-    return float(sum(signed_yaw(a.poses[entity], b.poses[entity])
-                     for a, b in itertools.pairwise(trajectory)))
+    """The entity's turn about +z from the trajectory's first state to its last, unwrapped step
+    by step (:class:`TwistAccumulator`): no wrap-around, whatever the turn, and no credit for
+    wobbling."""
+    if not trajectory:
+        return 0.0
+    twist = TwistAccumulator(trajectory[0].poses[entity])
+    for state in trajectory[1:]:
+        twist.update(state.poses[entity])
+    return twist.value
 
 
 def goal_satisfied(subtask: Subtask, state: WorldState,
                    geometry: Mapping[Entity, EntityGeometry], initial: WorldState | None = None,
                    previous: WorldState | None = None, th: Thresholds = THRESHOLDS,
-                   turned: float | None = None) -> Verdict:
+                   turned: float | None = None, upright: WorldState | None = None) -> Verdict:
     """The one entry point: does ``state`` satisfy ``subtask``'s goal?
 
     ``initial`` (the subtask's first state) is needed for rotating an object, whose goal is
     relative to where it started, and enables the placement goals' checks against it (upright,
     target not moved, patient moved; the last two only when ``state`` is a later step);
-    ``previous`` (the step before) enables the at-rest check, which is skipped without it;
-    ``turned`` is the object's integrated yaw since ``initial`` (:func:`integrated_yaw`).
+    ``upright`` (the episode's first state, in a sequence) is the state in which the patient
+    stood upright, when that is not ``initial`` (a bottle knocked over by an earlier subtask and
+    put on the cabinet lying down is not put down upright); ``previous`` (the step before)
+    enables the at-rest check, which is skipped without it; ``turned`` is the object's yaw
+    since ``initial``, unwrapped step by step (:func:`integrated_yaw`). A state with a NaN or
+    infinite value satisfies no goal.
     """
+    broken = non_finite(state)
+    if broken:
+        return Verdict(False, f"{broken} is not finite at step {state.step}: the simulation "
+                              "diverged")
     if subtask.action is Action.ROTATE:
         if subtask.modifier is not Modifier.RIGHT:
             raise ValueError(f"rotate supports only 'right', got {subtask.modifier.value}")
@@ -308,7 +379,8 @@ def goal_satisfied(subtask: Subtask, state: WorldState,
         if initial is None:
             raise ValueError(f"rotating the {subtask.patient.phrase} is judged against its "
                              "reset pose: pass initial=<the subtask's first WorldState>")
-        return object_turned_right(subtask.patient, state, initial, th, turned)
+        return object_turned_right(subtask.patient, state, initial, th, turned, previous)
     assert subtask.target is not None  # guaranteed by Subtask for put/sweep
     relation = on if subtask.modifier is Modifier.ON else right_of
-    return relation(subtask.patient, subtask.target, state, geometry, previous, th, initial)
+    return relation(subtask.patient, subtask.target, state, geometry, previous, th, initial,
+                    upright)

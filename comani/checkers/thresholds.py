@@ -80,13 +80,17 @@ class Thresholds:
     put_max_slide: float = 0.06
     #: put: ... and at least this share of the off-support path is held between the fingers.
     put_min_held_share: float = 0.7
+    #: put: ... and at least this share of its net displacement is made lifted in the fingers
+    #: (net, from the first to the last held and lifted state: shaking adds path, not carry).
+    put_min_held_carry_share: float = 0.7
     #: sweep: the patient may never rise more than this above its start height.
     sweep_max_lift: float = 0.015
     #: sweep: the patient must be pushed at least this far horizontally.
     sweep_min_push: float = 0.05
-    #: sweep: at least this share of its horizontal path is in contact with its initial support.
+    #: sweep: at least this share of its net displacement is made in contact with its initial
+    #: support (net displacement of each stretch off it, so back-and-forth cannot dilute it).
     sweep_min_support_share: float = 0.9
-    #: sweep: at most this share of its path is held between the fingers.
+    #: sweep: at most this share of its net displacement is made held between the fingers.
     sweep_max_held_share: float = 0.1
     #: sweep: at least this share of its path is in contact with the gripper (or hand).
     sweep_min_pushed_share: float = 0.5
@@ -103,7 +107,7 @@ class Thresholds:
 #: Version of the goal predicates and action-consistency rules. Bump it whenever a rule or a
 #: threshold changes what counts as success: every episode record stores it, and a run judged by
 #: other rules is never resumed into (docs/checkers.md lists the versions).
-CHECKERS_VERSION = "2"
+CHECKERS_VERSION = "3"
 
 #: The thresholds CoMani reports with. Results files record ``THRESHOLDS.to_dict()``.
 THRESHOLDS = Thresholds()

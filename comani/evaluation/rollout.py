@@ -190,11 +190,14 @@ class EpisodeResult:
 def episode_outcome(task: Task, summary: CompletionSummary,
                     verdicts: list[EpisodeVerdict]) -> tuple[bool, bool]:
     """(SR, ACSR) of an episode from its executed subtasks' verdicts: SR is the final goal (for
-    a sequence, every goal at the end); ACSR also needs every subtask run and done by its
-    instructed action. The one rule the evaluator and ``comani.gym`` both apply."""
+    a sequence, every goal at the end); ACSR also needs every subtask run, done by its
+    instructed action, with its goal met at the end of its segment. The one rule the evaluator
+    and ``comani.gym`` both apply."""
     success = summary.all_final if task.is_sequence else verdicts[0].sr
     finished = len(verdicts) == len(task.subtasks)
-    return success, success and finished and all(v.action.ok for v in verdicts)
+    # Each subtask done by its action *and* its goal met when its own segment ended: a token
+    # put declared done (SS) and pushed into place during the next subtask is no put.
+    return success, success and finished and all(v.success for v in verdicts)
 
 
 def step_budget(task: Task) -> int:
@@ -352,7 +355,8 @@ def play_episode(env: Any, policy: Policy, task: Task, init_index: int, *,
                     episode.step(act, {"scripted": "release_and_lift", "subtask": index})
             segment = episode.trajectory[start: episode.steps + 1]
             records.append(SubtaskRecord(index, subtask.instruction, start, episode.steps,
-                                         judge(subtask, segment, env.geometry)))
+                                         judge(subtask, segment, env.geometry,
+                                               upright=episode.trajectory[0])))
             switches.append(SwitchEvent(episode.steps, index, cause))
             if cause in ("budget", "error") or episode.steps >= total_budget:
                 break
