@@ -618,5 +618,8 @@ def test_upright_is_judged_against_the_episode_start_in_a_sequence() -> None:
     placed = state(200, {bottle: spot}, {bottle: lying}, {("wine_bottle", TABLE)})
     assert goal_satisfied(graph, placed, GEOMETRY, initial=knocked, previous=placed).ok
     verdict = goal_satisfied(graph, placed, GEOMETRY, initial=knocked, previous=placed,
-                             upright=state(0))
+                             episode_start=state(0))
     assert not verdict.ok and "not put down upright" in verdict.reason
+    assert verdict.values["target_shift_since_episode_start"] == pytest.approx(0.0)
+    assert "target_shift_since_episode_start" not in goal_satisfied(
+        graph, placed, GEOMETRY, initial=knocked, previous=placed, episode_start=knocked).values

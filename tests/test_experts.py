@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -357,6 +359,57 @@ def test_margins_report_the_worst_expert_value_per_rule() -> None:
     assert rows["sweep: support_share"]["n"] == 0  # a put task: no sweep values
     table = to_markdown(list(rows.values()))
     assert f"| put: slide | <= {THRESHOLDS.put_max_slide:.4g} | 2 |" in table
+
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("run_name", ["scripted-mod", "scripted-act"])
+def test_the_committed_expert_tables_are_those_of_the_committed_runs(run_name: str) -> None:
+    """results/experts/<suite>.csv is `--from-run results/runs/<run>`: the tables and the run
+    describe the same episodes, under the current checkers."""
+    from comani.experts.check import from_run, read_rows
+
+    suite, switch, rows, lines = from_run(REPO / "results" / "runs" / run_name)
+    committed = read_rows(REPO / "results" / "experts" / f"{suite.value}.csv")
+    keys = ("paper_index", "trials", "inits", "sr", "acsr", "mean_steps", "top_failure")
+    assert [{k: r[k] for k in keys} for r in rows] == [{k: r[k] for k in keys}
+                                                       for r in committed]
+    assert switch == "es" and len(lines) == sum(int(r["trials"]) for r in rows)
+
+
+def test_from_run_refuses_what_is_not_a_complete_expert_run(tmp_path) -> None:
+    import shutil
+
+    from comani.experts.check import RunError, from_run
+
+    with pytest.raises(RunError, match="not the scripted expert"):
+        from_run(REPO / "results" / "runs" / "graphpoint-small-mod-mod")
+    with pytest.raises(RunError, match=r"holds no episodes\.jsonl"):
+        from_run(tmp_path)
+    gap = tmp_path / "gap"
+    shutil.copytree(REPO / "results" / "runs" / "scripted-act", gap)
+    lines = (gap / "episodes.jsonl").read_text().splitlines(keepends=True)
+    (gap / "episodes.jsonl").write_text("".join(lines[:3] + lines[4:]))
+    with pytest.raises(RunError, match="with gaps"):
+        from_run(gap)
+
+
+def test_from_run_on_the_command_line_writes_the_tables(tmp_path) -> None:
+    import subprocess
+    import sys
+
+    out = tmp_path / "experts"
+    done = subprocess.run([sys.executable, "-m", "comani.experts.check", "--from-run",
+                           str(REPO / "results" / "runs" / "scripted-act"), "--out", str(out)],
+                          capture_output=True, text=True, cwd=REPO)
+    assert done.returncode == 0, done.stderr
+    assert {p.name for p in out.iterdir()} == {"act.csv", "act.md", "act.verdicts.jsonl"}
+    bad = subprocess.run([sys.executable, "-m", "comani.experts.check", "--from-run",
+                          str(REPO / "results" / "runs" / "graphpoint-small-mod-mod"),
+                          "--out", str(out)], capture_output=True, text=True, cwd=REPO)
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1, bad.stderr
 
 
 def test_a_low_start_rises_before_approaching() -> None:

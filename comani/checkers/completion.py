@@ -68,7 +68,7 @@ class CompletionTracker:
         #: Reference state per subtask (rotation goals are relative to it).
         self._reference = [initial] * n
         #: The episode's first state: where every patient stood upright.
-        self._upright = initial
+        self._episode_start = initial
         #: Per subtask that rotates an object: its twist since the reference, unwrapped step by
         #: step (None for the others), so a large turn the wrong way never wraps to "right".
         self._turned: list[TwistAccumulator | None] = [
@@ -96,7 +96,7 @@ class CompletionTracker:
             turned = twist.update(state.poses[subtask.patient]) if twist is not None else None
             verdict = goal_satisfied(subtask, state, self.geometry, initial=self._reference[i],
                                      previous=self._previous, th=self.th, turned=turned,
-                                     upright=self._upright)
+                                     episode_start=self._episode_start)
             self._verdicts[i] = verdict
             self._streak[i] = self._streak[i] + 1 if verdict.ok else 0
             if verdict.ok and self._first_held[i] is None:

@@ -291,12 +291,12 @@ def action_consistent(subtask: Subtask, trajectory: Sequence[WorldState],
 
 def judge(subtask: Subtask, trajectory: Sequence[WorldState],
           geometry: Mapping[Entity, EntityGeometry], th: Thresholds = THRESHOLDS,
-          upright: WorldState | None = None) -> EpisodeVerdict:
+          episode_start: WorldState | None = None) -> EpisodeVerdict:
     """Final goal (on the last state, relative to the first) and action consistency.
 
-    ``upright``: the state in which the patient stood upright when that is not the trajectory's
-    first (in a sequence, the episode's first state: :func:`goal_satisfied`). A trajectory with
-    a NaN or infinite value anywhere is judged a failure of both.
+    ``episode_start``: the episode's first state when that is not the trajectory's first (a
+    sequence's later subtask): where the patient stood upright (:func:`goal_satisfied`). A
+    trajectory with a NaN or infinite value anywhere is judged a failure of both.
     """
     if not trajectory:
         raise ValueError("cannot judge an empty trajectory: record at least the reset state")
@@ -310,7 +310,8 @@ def judge(subtask: Subtask, trajectory: Sequence[WorldState],
     turned = integrated_yaw(trajectory, subtask.patient) \
         if subtask.action is Action.ROTATE and subtask.patient is not Entity.STOVE_KNOB else None
     goal = goal_satisfied(subtask, trajectory[-1], geometry, initial=trajectory[0],
-                          previous=previous, th=th, turned=turned, upright=upright)
+                          previous=previous, th=th, turned=turned,
+                          episode_start=episode_start)
     action = action_consistent(subtask, trajectory, th)
     success = goal.ok and action.ok
     if success:

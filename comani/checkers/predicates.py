@@ -166,12 +166,18 @@ def _speeds(entity: Entity, state: WorldState, previous: WorldState | None,
 def _referred_as_instructed(patient: Entity, target: Entity, state: WorldState,
                             geometry: Mapping[Entity, EntityGeometry],
                             initial: WorldState | None, th: Thresholds,
-                            values: dict[str, float]) -> str | None:
+                            values: dict[str, float],
+                            episode_start: WorldState | None = None) -> str | None:
     """The goal is about the patient, relative to the target where it stood: the target may not
-    have been moved there, and the patient must have moved."""
+    have been moved there, and the patient must have moved. Given the episode's first state
+    when it is not ``initial`` (a sequence's later subtask), the target's shift since then is
+    measured too (a value, not yet a rule)."""
     if not _judges_motion(initial, state):
         return None
     assert initial is not None
+    if episode_start is not None and episode_start.step != initial.step:
+        values["target_shift_since_episode_start"] = _horizontal_shift(
+            target, episode_start, state, geometry)
     target_shift = _horizontal_shift(target, initial, state, geometry)
     patient_shift = _horizontal_shift(patient, initial, state, geometry)
     values.update(target_shift=target_shift, patient_shift=patient_shift)
@@ -219,10 +225,11 @@ def _released_and_resting(patient: Entity, state: WorldState, previous: WorldSta
 def on(patient: Entity, target: Entity, state: WorldState,
        geometry: Mapping[Entity, EntityGeometry], previous: WorldState | None = None,
        th: Thresholds = THRESHOLDS, initial: WorldState | None = None,
-       upright: WorldState | None = None) -> Verdict:
+       episode_start: WorldState | None = None) -> Verdict:
     """The patient rests on the target's top surface: above the target (not under it), its
     bottom near the target's top, its centre over the target's top footprint, touching it and
-    not the table, released, upright (relative to ``upright``, else ``initial``) and at rest; and
+    not the table, released, upright (relative to ``episode_start``, else ``initial``) and at
+    rest; and
     (given ``initial``) brought there, not the target brought to it."""
     _require(geometry, state, patient, target)
     p_pose, t_pose = state.poses[patient], state.poses[target]
@@ -260,9 +267,10 @@ def on(patient: Entity, target: Entity, state: WorldState,
     if state.touching(patient, TABLE):
         return Verdict(False, f"{patient.phrase} touches the table: it does not rest on the "
                               f"{target.phrase}", values)
-    failure = (_referred_as_instructed(patient, target, state, geometry, initial, th, values)
-               or _released_and_resting(patient, state, previous, upright or initial, th,
-                                        values))
+    failure = (_referred_as_instructed(patient, target, state, geometry, initial, th, values,
+                                       episode_start)
+               or _released_and_resting(patient, state, previous, episode_start or initial,
+                                        th, values))
     if failure:
         return Verdict(False, failure, values)
     return Verdict(True, f"{patient.phrase} rests on the {target.phrase}", values)
@@ -271,10 +279,11 @@ def on(patient: Entity, target: Entity, state: WorldState,
 def right_of(patient: Entity, target: Entity, state: WorldState,
              geometry: Mapping[Entity, EntityGeometry], previous: WorldState | None = None,
              th: Thresholds = THRESHOLDS, initial: WorldState | None = None,
-             upright: WorldState | None = None) -> Verdict:
+             episode_start: WorldState | None = None) -> Verdict:
     """The patient rests on the table to the right (-y) of the target: its centre beyond the
     target's right edge by a margin but within a maximum distance, roughly level in x, touching
-    the table, released, upright (relative to ``upright``, else ``initial``) and at rest; and
+    the table, released, upright (relative to ``episode_start``, else ``initial``) and at rest;
+    and
     (given ``initial``) brought there, not the target brought to it."""
     _require(geometry, state, patient, target)
     centre = box_center(state.poses[patient], geometry[patient])
@@ -297,9 +306,10 @@ def right_of(patient: Entity, target: Entity, state: WorldState,
                        values)
     if not state.touching(patient, TABLE):
         return Verdict(False, f"{patient.phrase} is not resting on the table", values)
-    failure = (_referred_as_instructed(patient, target, state, geometry, initial, th, values)
-               or _released_and_resting(patient, state, previous, upright or initial, th,
-                                        values))
+    failure = (_referred_as_instructed(patient, target, state, geometry, initial, th, values,
+                                       episode_start)
+               or _released_and_resting(patient, state, previous, episode_start or initial,
+                                        th, values))
     if failure:
         return Verdict(False, failure, values)
     return Verdict(True, f"{patient.phrase} rests right of the {target.phrase}", values)
@@ -354,15 +364,16 @@ def integrated_yaw(trajectory: Sequence[WorldState], entity: Entity) -> float:
 def goal_satisfied(subtask: Subtask, state: WorldState,
                    geometry: Mapping[Entity, EntityGeometry], initial: WorldState | None = None,
                    previous: WorldState | None = None, th: Thresholds = THRESHOLDS,
-                   turned: float | None = None, upright: WorldState | None = None) -> Verdict:
+                   turned: float | None = None, episode_start: WorldState | None = None
+                   ) -> Verdict:
     """The one entry point: does ``state`` satisfy ``subtask``'s goal?
 
     ``initial`` (the subtask's first state) is needed for rotating an object, whose goal is
     relative to where it started, and enables the placement goals' checks against it (upright,
     target not moved, patient moved; the last two only when ``state`` is a later step);
-    ``upright`` (the episode's first state, in a sequence) is the state in which the patient
-    stood upright, when that is not ``initial`` (a bottle knocked over by an earlier subtask and
-    put on the cabinet lying down is not put down upright); ``previous`` (the step before)
+    ``episode_start`` (the episode's first state, in a sequence) is where every patient stood
+    upright, when that is not ``initial`` (a bottle knocked over by an earlier subtask and put
+    on the cabinet lying down is not put down upright); ``previous`` (the step before)
     enables the at-rest check, which is skipped without it; ``turned`` is the object's yaw
     since ``initial``, unwrapped step by step (:func:`integrated_yaw`). A state with a NaN or
     infinite value satisfies no goal.
@@ -383,4 +394,4 @@ def goal_satisfied(subtask: Subtask, state: WorldState,
     assert subtask.target is not None  # guaranteed by Subtask for put/sweep
     relation = on if subtask.modifier is Modifier.ON else right_of
     return relation(subtask.patient, subtask.target, state, geometry, previous, th, initial,
-                    upright)
+                    episode_start)

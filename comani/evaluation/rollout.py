@@ -356,7 +356,7 @@ def play_episode(env: Any, policy: Policy, task: Task, init_index: int, *,
             segment = episode.trajectory[start: episode.steps + 1]
             records.append(SubtaskRecord(index, subtask.instruction, start, episode.steps,
                                          judge(subtask, segment, env.geometry,
-                                               upright=episode.trajectory[0])))
+                                               episode_start=episode.trajectory[0])))
             switches.append(SwitchEvent(episode.steps, index, cause))
             if cause in ("budget", "error") or episode.steps >= total_budget:
                 break

@@ -4,6 +4,11 @@
     python -m comani.experts.check --suite act --trials 30 --tasks 4,5,6,9
     python -m comani.experts.check --suite seq --trials 20 --switch ss
     python -m comani.experts.check --suite mod --tasks 10-17 --first-init 10 --trials 20 --merge
+    python -m comani.experts.check --from-run results/runs/scripted-mod
+
+``--from-run`` builds the same tables from the records of a finished
+``comani evaluate --policy scripted`` run instead of simulating again (the evaluator runs
+episodes in parallel and resumes, and the tables then describe exactly the committed run).
 
 Writes ``<out>/<name>.csv`` and ``<out>/<name>.md`` (paper index and code ID per row, the
 command that made them, and the most common failure reason per task; ``<name>`` is the suite, or
@@ -25,11 +30,12 @@ import time
 from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from comani.checkers.thresholds import CHECKERS_VERSION
-from comani.tasks import Suite, parse_task_list
+from comani.tasks import Suite, Task, parse_task_list
 
 DEFAULT_OUT = Path("results/experts")
 #: The target the experts are held to (ACSR where it applies, else SR).
@@ -76,32 +82,13 @@ def measure(suite: Suite, task_list: str | None, trials: int, first_init: int = 
                         failures[_short(result.reason)] += 1
                     if log is not None:
                         for record in result.subtasks:
-                            log.write(json.dumps({
-                                "suite": suite.value, "paper_index": task.paper_index.value,
-                                "init": init, "switch": switch, "subtask": record.index,
-                                **record.verdict.to_dict()}) + "\n")
+                            log.write(json.dumps(verdict_line(
+                                suite.value, task.paper_index.value, init, switch,
+                                record.index, record.verdict.to_dict())) + "\n")
                         log.flush()
                     progress.advance(bar)
-                row: dict[str, object] = {
-                    "suite": suite.value, "paper_index": task.paper_index.value,
-                    "code_id": task.code_id.value, "split": task.split.value,
-                    "instruction": task.instruction, "trials": trials,
-                    "inits": f"{first_init}-{first_init + trials - 1}",
-                    "sr": round(sr / trials, 4), "acsr": round(acsr / trials, 4),
-                }
-                if task.is_sequence:
-                    n = len(task.subtasks)
-                    row["switch"] = switch
-                    for k in range(1, n + 1):  # SR_k: ordered prefix >= k
-                        done = sum(c for p, c in prefix_counts.items() if p >= k)
-                        row[f"sr{k}_prefix"] = round(done / trials, 4)
-                    row["pr"] = round(sum(p * c for p, c in prefix_counts.items())
-                                      / (n * trials), 4)
-                row.update({
-                    "mean_steps": round(steps / trials, 1),
-                    "seconds_per_episode": round((time.perf_counter() - started) / trials, 2),
-                    "top_failure": failures.most_common(1)[0][0] if failures else "",
-                })
+                row = summary_row(task, switch, first_init, trials, sr, acsr, steps,
+                                  time.perf_counter() - started, prefix_counts, failures)
                 rows.append(row)
                 progress.console.print(f"{task.label}: SR {sr}/{trials}, ACSR {acsr}/{trials}")
                 if on_row is not None:
@@ -111,6 +98,107 @@ def measure(suite: Suite, task_list: str | None, trials: int, first_init: int = 
         if log is not None:
             log.close()
     return rows
+
+
+def summary_row(task: Task, switch: str, first_init: int, trials: int, sr: int, acsr: int,
+                steps: int, seconds: float, prefix_counts: Counter[int],
+                failures: Counter[str]) -> dict[str, object]:
+    """One task's table row from its episode counts."""
+    row: dict[str, object] = {
+        "suite": task.suite.value, "paper_index": task.paper_index.value,
+        "code_id": task.code_id.value, "split": task.split.value,
+        "instruction": task.instruction, "trials": trials,
+        "inits": f"{first_init}-{first_init + trials - 1}",
+        "sr": round(sr / trials, 4), "acsr": round(acsr / trials, 4),
+    }
+    if task.is_sequence:
+        n = len(task.subtasks)
+        row["switch"] = switch
+        for k in range(1, n + 1):  # SR_k: ordered prefix >= k
+            done = sum(c for p, c in prefix_counts.items() if p >= k)
+            row[f"sr{k}_prefix"] = round(done / trials, 4)
+        row["pr"] = round(sum(p * c for p, c in prefix_counts.items()) / (n * trials), 4)
+    row.update({
+        "mean_steps": round(steps / trials, 1),
+        "seconds_per_episode": round(seconds / trials, 2),
+        "top_failure": failures.most_common(1)[0][0] if failures else "",
+    })
+    return row
+
+
+def verdict_line(suite: str, paper_index: int, init: int, switch: str, subtask: int,
+                 verdict: dict[str, object]) -> dict[str, object]:
+    """One judged subtask as ``<name>.verdicts.jsonl`` stores it (what the margins read)."""
+    return {"suite": suite, "paper_index": paper_index, "init": init, "switch": switch,
+            "subtask": subtask, **verdict}
+
+
+class RunError(ValueError):
+    """A run directory that cannot be tabulated as the experts' (named, with the fix)."""
+
+
+def from_run(run: Path) -> tuple[Suite, str, list[dict[str, object]], list[dict[str, object]]]:
+    """(suite, switch, rows, verdict lines) of a finished scripted-expert evaluation run.
+
+    Refuses a run of another policy, one judged by other checkers, one with episodes that
+    could not be evaluated, and one whose tasks have unequal or non-contiguous initial states.
+    """
+    from comani.evaluation.records import (
+        EPISODES_FILE,
+        effective_records,
+        is_error_record,
+        read_episodes,
+    )
+    from comani.tasks import PaperIndex, get_task
+
+    path = run / EPISODES_FILE
+    if not path.is_file():
+        raise RunError(f"{run} holds no {EPISODES_FILE}; run `comani evaluate --policy scripted "
+                       f"--out {run}` first")
+    records = list(effective_records(read_episodes(path)).values())
+    if not records:
+        raise RunError(f"{path} is empty; run `comani evaluate --policy scripted --out {run}`")
+    policies = {r.get("policy") for r in records}
+    versions = {r.get("checkers_version", "1") for r in records}
+    errors = [r for r in records if is_error_record(r)]
+    if policies != {"scripted"}:
+        raise RunError(f"{run} is a run of {sorted(map(str, policies))}, not the scripted expert")
+    if versions != {CHECKERS_VERSION}:
+        raise RunError(f"{run} was judged by checkers {sorted(versions)}, these are "
+                       f"{CHECKERS_VERSION}; re-run it into a fresh directory")
+    if errors:
+        raise RunError(f"{run} has {len(errors)} episodes that could not be evaluated; resume "
+                       "the run (`comani evaluate` with the same --out) first")
+    suite = Suite(records[0]["suite"])
+    switches = {r["switch"] for r in records}
+    if len(switches) != 1:
+        raise RunError(f"{run} mixes switching modes {sorted(switches)}")
+    (switch,) = switches
+    by_task: dict[int, list[dict[str, Any]]] = {}
+    for record in records:
+        by_task.setdefault(int(record["paper_index"]), []).append(record)
+    rows, lines = [], []
+    for index in sorted(by_task, key=lambda i: by_task[i][0]["config"]["tasks"].index(i)):
+        task = get_task(suite, PaperIndex(suite, index))
+        episodes = sorted(by_task[index], key=lambda r: int(r["init_index"]))
+        inits = [int(r["init_index"]) for r in episodes]
+        if inits != list(range(inits[0], inits[0] + len(inits))):
+            raise RunError(f"{run}: {task.label} has initial states {inits[0]}..{inits[-1]} "
+                           f"with gaps ({len(inits)} episodes); resume the run first")
+        results = [r["result"] for r in episodes]
+        prefix_counts = Counter(int(r["ordered_prefix"]) for r in results)
+        failures = Counter(_short(r["reason"]) for r in results if not r["acsr"])
+        rows.append(summary_row(
+            task, switch, inits[0], len(inits), sum(bool(r["success"]) for r in results),
+            sum(bool(r["acsr"]) for r in results), sum(int(r["steps"]) for r in results),
+            sum(float(r["wall_time"]) for r in results), prefix_counts, failures))
+        for init, result in zip(inits, results, strict=True):
+            for sub in result["subtasks"]:
+                if sub.get("executed", True) and "goal" in sub:
+                    verdict = {k: sub[k] for k in ("success", "sr", "reason", "goal", "action")}
+                    lines.append(verdict_line(suite.value, index, init, switch, sub["index"],
+                                              verdict))
+    return suite, switch, rows, lines
 
 
 def gate_rate(row: dict[str, object]) -> float:
@@ -246,7 +334,11 @@ def write_tables(rows: list[dict[str, object]], name: str, title: str, out_dir: 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--suite", required=True, choices=[s.value for s in Suite])
+    parser.add_argument("--suite", choices=[s.value for s in Suite],
+                        help="the suite to simulate (required unless --from-run)")
+    parser.add_argument("--from-run", type=Path, default=None,
+                        help="tabulate a finished `comani evaluate --policy scripted` run "
+                             "instead of simulating")
     parser.add_argument("--trials", type=int, default=None,
                         help="initial states per task (default 30; 20 for seq)")
     parser.add_argument("--tasks", default=None,
@@ -259,14 +351,30 @@ def main(argv: list[str] | None = None) -> None:
                         help="pool into the tables in --out (next initial states, more "
                              "tasks; a task re-run from the same first init is replaced)")
     args = parser.parse_args(argv)
+    command = "python -m comani.experts.check " + shlex.join(argv if argv is not None
+                                                              else sys.argv[1:])
+    if args.from_run is not None:
+        try:
+            suite, switch, rows, lines = from_run(args.from_run)
+        except RunError as exc:
+            parser.exit(2, f"error: {exc}\n")
+        name = f"seq-{switch}" if suite is Suite.SEQ else suite.value
+        title = f"{suite.title} ({switch.upper()})" if suite is Suite.SEQ else suite.title
+        args.out.mkdir(parents=True, exist_ok=True)
+        with (args.out / f"{name}.verdicts.jsonl").open("w") as handle:
+            handle.writelines(json.dumps(line) + "\n" for line in lines)
+        for path in (*write_tables(rows, name, title, args.out, command),
+                     args.out / f"{name}.verdicts.jsonl"):
+            print(f"wrote {path}")
+        return
+    if args.suite is None:
+        parser.error("give --suite (to simulate) or --from-run RUN")
     suite = Suite.parse(args.suite)
     trials = args.trials or (20 if suite is Suite.SEQ else 30)
     if trials < 1:
         parser.error(f"--trials must be >= 1, got {trials}")
     name = f"seq-{args.switch}" if suite is Suite.SEQ else suite.value
     title = f"{suite.title} ({args.switch.upper()})" if suite is Suite.SEQ else suite.title
-    command = "python -m comani.experts.check " + shlex.join(argv if argv is not None
-                                                              else sys.argv[1:])
     earlier: list[dict[str, object]] = []
     if args.merge:
         csv_path = args.out / f"{name}.csv"

@@ -40,6 +40,7 @@ BOUNDS = (
     Bound("put", "action", "carried_share", "put_min_carried_share", upper=False),
     Bound("put", "action", "slide", "put_max_slide", upper=True),
     Bound("put", "action", "held_share_off_support", "put_min_held_share", upper=False),
+    Bound("put", "action", "held_carry_share", "put_min_held_carry_share", upper=False),
     Bound("sweep", "action", "max_rise", "sweep_max_lift", upper=True),
     Bound("sweep", "action", "pushed", "sweep_min_push", upper=False),
     Bound("sweep", "action", "support_share", "sweep_min_support_share", upper=False),
