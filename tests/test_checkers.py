@@ -537,18 +537,20 @@ def test_the_turn_keeps_counting_whole_revolutions() -> None:
     assert verdict.action.values["yaw"] == pytest.approx(3 * math.pi)
 
 
-def test_a_cheese_turned_in_mid_air_is_not_rotated_until_let_go() -> None:
-    """Still in the gripper, or still spinning after the release: not yet rotated."""
+def test_a_cheese_still_spinning_is_not_rotated_yet() -> None:
+    """Flicked into a spin (or still being turned): not at rest, not yet rotated; held still
+    in the gripper after the turn it is (the paper's goal does not judge the hold)."""
     graph = subtask("Rotate the cream cheese right.")
     initial = state(0)
-    held = state(9, {CHEESE: START[CHEESE] + [0, 0, 0.01]}, {CHEESE: yaw_quat(0.8)},
-                 {("cream_cheese", "gripper")}, pinched={"cream_cheese"}, opening=0.04)
-    verdict = goal_satisfied(graph, held, GEOMETRY, initial=initial, previous=held, turned=0.8)
-    assert not verdict.ok and "still held" in verdict.reason
     spinning = state(10, quats={CHEESE: yaw_quat(0.9)})
     verdict = goal_satisfied(graph, spinning, GEOMETRY, initial=initial,
                              previous=state(9, quats={CHEESE: yaw_quat(0.8)}), turned=0.9)
-    assert not verdict.ok and "still turning" in verdict.reason
+    assert not verdict.ok and "still moving or turning" in verdict.reason
+    assert verdict.values["angular_speed"] == pytest.approx(2.0)
+    held = state(9, {CHEESE: START[CHEESE] + [0, 0, 0.01]}, {CHEESE: yaw_quat(0.8)},
+                 {("cream_cheese", "gripper")}, pinched={"cream_cheese"}, opening=0.04)
+    verdict = goal_satisfied(graph, held, GEOMETRY, initial=initial, previous=held, turned=0.8)
+    assert verdict.ok, verdict.reason
 
 
 def test_a_throw_diluted_by_shaking_in_the_grip_is_not_a_put() -> None:

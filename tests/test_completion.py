@@ -66,7 +66,7 @@ def test_rotation_reference_follows_the_active_subtask() -> None:
     cheese = Entity.CREAM_CHEESE
     tracker = CompletionTracker([subtask("Rotate the cream cheese right.")], GEOMETRY, state(0))
     tracker.update(state(1, quats={cheese: yaw_quat(0.7)}))
-    assert not tracker.holds(0) and "still turning" in tracker.verdict(0).reason
+    assert not tracker.holds(0) and "still moving or turning" in tracker.verdict(0).reason
     turned = state(2, quats={cheese: yaw_quat(0.7)})
     tracker.update(turned)  # at rest now
     assert tracker.holds(0)

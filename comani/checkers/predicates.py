@@ -329,8 +329,9 @@ def object_turned_right(patient: Entity, state: WorldState, initial: WorldState,
                         th: Thresholds = THRESHOLDS, turned: float | None = None,
                         previous: WorldState | None = None) -> Verdict:
     """The object turned counter-clockwise (about +z, from above) by at least the threshold, is
-    not tilted beyond the maximum, and was let go and is at rest (a cheese turned in mid-air, or
-    still spinning, has not been rotated yet). ``turned`` is the twist since ``initial``
+    not tilted beyond the maximum, and is at rest (a cheese flicked into a spin, or still being
+    turned, has not been rotated yet; whether the gripper still holds it is not judged, as in
+    the paper's goal). ``turned`` is the twist since ``initial``
     unwrapped step by step (:func:`integrated_yaw`: a 5.6 rad clockwise turn is -5.6, not
     +0.7); without it the wrapped difference between the two poses is used."""
     yaw = signed_yaw(initial.poses[patient], state.poses[patient]) if turned is None else turned
@@ -343,9 +344,14 @@ def object_turned_right(patient: Entity, state: WorldState, initial: WorldState,
         way = " (turned the wrong way)" if yaw < -th.turn_noise else ""
         return Verdict(False, f"{patient.phrase} yaw {yaw:+.2f} rad, needs >= "
                               f"{th.rotate_min_yaw}{way}", values)
-    failure = _released_and_resting(patient, state, previous, None, th, values)
-    if failure:
-        return Verdict(False, failure, values)
+    speeds = _speeds(patient, state, previous, th)
+    if speeds is not None:
+        speed, spin = speeds
+        values.update(speed=speed, angular_speed=spin)
+        if speed > th.rest_max_speed or spin > th.rest_max_angular_speed:
+            return Verdict(False, f"{patient.phrase} is still moving or turning ({speed:.3f} "
+                                  f"m/s, {spin:.2f} rad/s; at rest is <= {th.rest_max_speed} "
+                                  f"m/s and {th.rest_max_angular_speed} rad/s)", values)
     return Verdict(True, f"{patient.phrase} turned {yaw:.2f} rad counter-clockwise", values)
 
 
