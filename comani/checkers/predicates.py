@@ -194,9 +194,8 @@ def _referred_as_instructed(patient: Entity, target: Entity, state: WorldState,
 def _released_and_resting(patient: Entity, state: WorldState, previous: WorldState | None,
                           upright: WorldState | None, th: Thresholds,
                           values: dict[str, float]) -> str | None:
-    """The shared tail of the placement goals (and of rotating an object): released, put down
-    upright (given ``upright``, a state in which the patient stood upright) and at rest;
-    returns the failing condition, or None."""
+    """The shared tail of the placement goals: released, put down upright (given ``upright``,
+    a state in which the patient stood upright) and at rest; the failing condition, or None."""
     if state.touched_by_robot(patient):
         return f"{patient.phrase} is still held by (or touching) the gripper"
     if upright is not None and patient in upright.poses:
@@ -229,8 +228,7 @@ def on(patient: Entity, target: Entity, state: WorldState,
     """The patient rests on the target's top surface: above the target (not under it), its
     bottom near the target's top, its centre over the target's top footprint, touching it and
     not the table, released, upright (relative to ``episode_start``, else ``initial``) and at
-    rest; and
-    (given ``initial``) brought there, not the target brought to it."""
+    rest; and (given ``initial``) brought there, not the target brought to it."""
     _require(geometry, state, patient, target)
     p_pose, t_pose = state.poses[patient], state.poses[target]
     p_geom, t_geom = geometry[patient], geometry[target]
@@ -283,8 +281,7 @@ def right_of(patient: Entity, target: Entity, state: WorldState,
     """The patient rests on the table to the right (-y) of the target: its centre beyond the
     target's right edge by a margin but within a maximum distance, roughly level in x, touching
     the table, released, upright (relative to ``episode_start``, else ``initial``) and at rest;
-    and
-    (given ``initial``) brought there, not the target brought to it."""
+    and (given ``initial``) brought there, not the target brought to it."""
     _require(geometry, state, patient, target)
     centre = box_center(state.poses[patient], geometry[patient])
     t_corners = box_corners(state.poses[target], geometry[target])
@@ -331,9 +328,9 @@ def object_turned_right(patient: Entity, state: WorldState, initial: WorldState,
     """The object turned counter-clockwise (about +z, from above) by at least the threshold, is
     not tilted beyond the maximum, and is at rest (a cheese flicked into a spin, or still being
     turned, has not been rotated yet; whether the gripper still holds it is not judged, as in
-    the paper's goal). ``turned`` is the twist since ``initial``
-    unwrapped step by step (:func:`integrated_yaw`: a 5.6 rad clockwise turn is -5.6, not
-    +0.7); without it the wrapped difference between the two poses is used."""
+    the paper's goal). ``turned`` is the twist since ``initial`` unwrapped step by step
+    (:func:`integrated_yaw`: a 5.6 rad clockwise turn is -5.6, not +0.7); without it the
+    wrapped difference between the two poses is used."""
     yaw = signed_yaw(initial.poses[patient], state.poses[patient]) if turned is None else turned
     tipped = tilt(initial.poses[patient], state.poses[patient])
     values = {"yaw": yaw, "tilt": tipped}

@@ -53,6 +53,10 @@ BOUNDS = (
     Bound("place", "goal", "speed", "rest_max_speed", upper=True),
     Bound("place", "goal", "angular_speed", "rest_max_angular_speed", upper=True),
     Bound("place", "goal", "target_shift", "target_max_displacement", upper=True),
+    # Not a rule yet (Seq, measured in version 3): the bound the target rule would have if it
+    # counted from the episode's start rather than the subtask's.
+    Bound("place", "goal", "target_shift_since_episode_start", "target_max_displacement",
+          upper=True),
     Bound("place", "goal", "patient_shift", "patient_min_displacement", upper=False),
     Bound("place", "goal", "above_target_centre", "on_min_above_target_centre", upper=False),
 )
