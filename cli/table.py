@@ -147,7 +147,7 @@ def _print_terminal(console, result_tables, episodes, metric: str | None) -> Non
 
 
 def _print_comparisons(console, episodes, metric: str | None) -> None:
-    from comani import metrics
+    from comani import metrics, tables
     from comani.tasks import Suite
 
     if episodes is None or episodes["run"].nunique() < 2:
@@ -158,6 +158,9 @@ def _print_comparisons(console, episodes, metric: str | None) -> None:
         wanted = metric or {Suite.MOD.value: "sr", Suite.ACT.value: "acsr"}.get(
             suite_name, "sr_2_ordered_prefix")
         for other in runs[1:]:
+            pair = part[part["run"].isin([runs[0], other])]
+            for note in tables.differing_settings(pair):
+                console.print(f"[yellow]{Suite(suite_name).title}: {note}[/yellow]")
             try:
                 result = metrics.paired_comparison(part[part["run"] == runs[0]],
                                                    part[part["run"] == other], wanted)

@@ -285,8 +285,29 @@ def build_table(
     if any(UNKNOWN_TRAINING_NOTE in row.label for row in rows):
         notes.append(f"({UNKNOWN_TRAINING_NOTE}): the policy carries no training provenance "
                      "(remote or plug-in), so OOD cells could not be checked for leakage.")
+    if episodes is not None and not episodes.empty:
+        notes += differing_settings(episodes)
     notes.append("Means weight every task equally; task numbers are paper indices (Table I).")
     return ResultTable(title, suite, columns, rows, switch_column, notes)
+
+
+#: Recorded settings that change what a rate means; runs side by side that differ in one are
+#: named, so a reader does not compare rules (or perception) while believing to compare policies.
+JUDGING_SETTINGS = {"checkers_version": "checkers version", "perception": "perception"}
+
+
+def differing_settings(episodes: pd.DataFrame) -> list[str]:
+    """A note per setting in :data:`JUDGING_SETTINGS` whose value differs between the runs."""
+    notes = []
+    for column, name in JUDGING_SETTINGS.items():
+        if column not in episodes or episodes[column].nunique() < 2:
+            continue
+        per_run = episodes.groupby("run", sort=False)[column].unique()
+        listed = "; ".join(f"{run}: {', '.join(map(str, values))}"
+                           for run, values in per_run.items())
+        notes.append(f"Not like for like: the runs differ in {name} ({listed}); their rates "
+                     f"were judged or observed differently, not only by different policies.")
+    return notes
 
 
 def _reference_rows(reference: str, suite: Suite, columns: Sequence[Column], notes: list[str],

@@ -243,6 +243,39 @@ def test_cli_tells_two_runs_of_one_policy_apart_by_directory(tmp_path):
     # the directory suffix is data, not Rich markup: it must survive into every table
     assert shown.output.count("[ckpt-6k]") >= 3 and shown.output.count("[ckpt-12k]") >= 3
 
+def test_runs_with_the_same_folder_name_stay_apart_and_a_run_given_twice_is_refused(tmp_path):
+    """a/run and b/run are two runs (two rows, labelled by the path tail that differs); the same
+    run by another path (its episodes.jsonl, a symlink) would count every episode twice."""
+    for name, rate in (("a", 0.5), ("b", 0.9)):
+        metrics.write_run(tmp_path / name / "run", metrics.synthetic_run(
+            Suite.MOD, rate, episodes_per_task=2, policy="graphpoint"))
+    episodes = metrics.load_runs([tmp_path / "a" / "run", tmp_path / "b" / "run"])
+    assert set(episodes["run"]) == {"graphpoint ES [a/run]", "graphpoint ES [b/run]"}
+    (tmp_path / "alias").symlink_to(tmp_path / "a" / "run")
+    for again in (tmp_path / "a" / "run" / "episodes.jsonl", tmp_path / "alias"):
+        with pytest.raises(ValueError, match="give each run once"):
+            metrics.load_runs([tmp_path / "a" / "run", again])
+
+
+def test_runs_judged_by_different_checkers_are_flagged(tmp_path):
+    """Side by side, a run judged by other rules (or perceived otherwise) is named in a note,
+    and --compare says so before its paired test."""
+    runs = []
+    for name, version in (("new", "3"), ("old", None)):
+        records = metrics.synthetic_run(Suite.MOD, 0.5, episodes_per_task=2, policy=name)
+        runs.append(metrics.write_run(tmp_path / name, [replace(r, checkers_version=version)
+                                                        for r in records]))
+    table = tables.build_table(metrics.load_runs(runs), Suite.MOD)
+    (note,) = [n for n in table.notes if "Not like for like" in n]
+    assert "checkers version (new ES: 3; old ES: 1)" in note
+    same = tables.build_table(metrics.load_runs(runs[:1]), Suite.MOD)
+    assert not any("Not like for like" in n for n in same.notes)
+    shown = CliRunner().invoke(_app(), ["table", *map(str, runs), "--compare"],
+                               env={"COLUMNS": "200"})
+    assert shown.exit_code == 0, shown.output
+    assert "CoMani-Mod: Not like for like" in " ".join(shown.output.split())
+
+
 def test_cli_reports_a_bad_record_with_its_line(tmp_path):
     task = get_task(Suite.MOD, PaperIndex(Suite.MOD, 0))
     bad = replace(metrics.synthetic_episode(task, 0), code_id=0)

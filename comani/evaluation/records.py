@@ -63,7 +63,7 @@ from comani.run_dir import (
     write_atomically,
 )
 from comani.run_dir import run_lock as shared_run_lock
-from comani.sim.perception_spec import DEFAULT_SPEC
+from comani.sim.perception_spec import DEFAULT_SPEC, LEGACY_SPEC
 
 REPLAYS_DIR = "replays"
 #: Where relative checkpoint paths in records start from: the checkout holding this package.
@@ -137,7 +137,7 @@ class RunConfig:
     image_size: int = identity_field(128)
     #: The ``--perception`` setting (comani.sim.perception_spec); records from before it were
     #: perceived by perception v1 (shoulder camera, per-step sampling with replacement).
-    perception: str = identity_field(DEFAULT_SPEC, legacy="oracle (perception v1)")
+    perception: str = identity_field(DEFAULT_SPEC, legacy=LEGACY_SPEC)
     #: The policy's declared ``point_mode`` (comani.protocol): "track" keeps entity points.
     point_mode: str = identity_field("sample", write_default=False)
     policy_kwargs: dict[str, Any] = field(default_factory=dict, metadata=identity_metadata({}))

@@ -28,6 +28,7 @@ from comani.episode_records import (
 from comani.errors import CoManiFileNotFoundError, CoManiValueError
 from comani.metrics.failures import classify_failure
 from comani.metrics.rates import classify_switches, ordered_prefix_length
+from comani.sim.perception_spec import LEGACY_SPEC
 from comani.tasks import CodeId, PaperIndex, Suite, Task, get_task
 
 
@@ -105,6 +106,10 @@ def parse_record(raw: Any, where: str) -> dict[str, Any]:
         "error": result.get("error"),
         # the leakage guard's verdict (comani.provenance); absent in older records
         "leaked": bool(record.leakage),
+        # which rules judged it and how it was perceived (older records: the legacy values),
+        # so tables can say when the runs they put side by side differ in either
+        "checkers_version": str(record.checkers_version or "1"),
+        "perception": str((record.config or {}).get("perception", LEGACY_SPEC)),
         "training_data": str(record.training_data or "unrecorded"),
         "switches": classify_switches(result),
         # why it failed (comani.metrics.failures): None for an ACSR success
@@ -230,17 +235,43 @@ def load_run(path: str | Path) -> pd.DataFrame:
 
 
 def load_runs(paths: Iterable[str | Path]) -> pd.DataFrame:
-    """Episodes of several runs, with a unique ``run`` label per (directory, label)."""
+    """Episodes of several runs, with a unique ``run`` label per (directory, label).
+
+    A run given twice (the same directory by two paths, a symlink, or the directory and its
+    ``episodes.jsonl``) is refused: it would count every episode twice and pair a run with
+    itself. Runs sharing a label are told apart by the shortest tail of their paths that
+    differs (``a/run`` and ``b/run`` show as ``[a/run]`` and ``[b/run]``, not both ``[run]``).
+    """
     frames = [load_run(p) for p in paths]
     if not frames:
         raise CoManiValueError("give at least one run directory or episodes.jsonl file")
+    seen: dict[str, str] = {}
+    for frame in frames:
+        given = str(frame["run_dir"].iloc[0])
+        real = str(Path(given).resolve())
+        if real in seen:
+            raise CoManiValueError(f"{given} is the run {seen[real]} again (both are {real}); "
+                                   "give each run once")
+        seen[real] = given
     episodes = pd.concat(frames, ignore_index=True)
-    owners = episodes.groupby("run")["run_dir"].nunique()
-    clashing = set(owners[owners > 1].index)
-    if clashing:
-        labels = [
-            f"{run} [{Path(d).name}]" if run in clashing else run
-            for run, d in zip(episodes["run"], episodes["run_dir"], strict=True)
-        ]
+    owners = episodes.groupby("run")["run_dir"].unique()
+    names: dict[tuple[str, str], str] = {}
+    for run, dirs in owners.items():
+        if len(dirs) > 1:
+            names.update({(run, d): f"{run} [{tail}]"
+                          for d, tail in zip(dirs, _distinct_tails(list(dirs)), strict=True)})
+    if names:
+        labels = [names.get((run, d), run)
+                  for run, d in zip(episodes["run"], episodes["run_dir"], strict=True)]
         episodes = episodes.assign(run=labels)
     return episodes
+
+
+def _distinct_tails(dirs: list[str]) -> list[str]:
+    """The shortest trailing parts of each path that tell them all apart."""
+    parts = [Path(d).resolve().parts for d in dirs]
+    for n in range(1, max(len(p) for p in parts) + 1):
+        tails = ["/".join(p[-n:]) for p in parts]
+        if len(set(tails)) == len(tails):
+            return tails
+    return [str(Path(d).resolve()) for d in dirs]

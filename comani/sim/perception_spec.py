@@ -26,6 +26,8 @@ from comani.errors import CoManiError
 #: a training machine without one can check it.
 PERCEPTION_VERSION = 2
 DEFAULT_SPEC = "oracle"
+#: What records from before ``--perception`` existed were perceived with.
+LEGACY_SPEC = "oracle (perception v1)"
 #: Short names of the model's cameras that perception can look through. ``shoulder`` is CoMani's
 #: own camera behind and above the robot (the reference frame of every ``*_points`` key);
 #: ``front`` is robosuite's ``agentview``, in front of the table facing the robot (LIBERO's
