@@ -345,12 +345,15 @@ def test_a_committed_run_resumes_from_a_clone_elsewhere(tmp_path: Path) -> None:
 
 
 def test_a_run_judged_by_other_checkers_is_refused(tmp_path: Path) -> None:
-    """A committed run from before checkers version 2 names the version difference."""
-    run = REPO / "results" / "runs" / "scripted-seq-es"
+    """A committed run from before checkers version 2 (its records carry no version) names the
+    version difference."""
+    run = REPO / "results" / "runs" / "act-small-mod"
     shutil.copytree(run, tmp_path / "old")
-    code, _, err = cli("evaluate", "-p", "scripted", "-s", "seq", "--out", str(tmp_path / "old"),
-                       "--no-progress")
-    assert code == 2 and "checkers_version: '1' there" in err
+    config = json.loads((run / RUN_FILE).read_text())
+    assert "checkers_version" not in config  # judged by version 1
+    code, _, err = cli("evaluate", "-p", config["policy"], "-s", "mod", "--out",
+                       str(tmp_path / "old"), "--no-progress")
+    assert code == 2 and "checkers_version: '1' there" in err, err
 
 
 # ------------------------------------------------------------------ 10: no tracebacks
