@@ -513,3 +513,22 @@ def test_a_corrupt_checkpoint_is_one_line_and_blocks_nothing(tmp_path: Path,
     code, out_text, _ = cli("evaluate", "-p", FAKE_POLICY, "-s", "mod", "-t", "0", "-n", "1",
                             "--out", str(out), "--no-progress", *FAKE_ENV_ARGS)
     assert code == 0 and "ran 1" in out_text
+
+
+def test_weights_changed_during_a_run_are_refused_when_a_policy_is_built(tmp_path: Path) -> None:
+    """A worker builds its policy on its first episode, and again after a timeout: if the file
+    at the checkpoint path changed since the run began (a trainer writing it), the records would
+    name weights that did not play; the build refuses instead."""
+    from comani.evaluation.request import EvaluationRequest
+    from comani.evaluation.worker import build_policy
+
+    weights = tmp_path / "weights.pt"
+    weights.write_bytes(b"the weights the run began with")
+    request = EvaluationRequest(FAKE_POLICY, "mod", tasks="0", trials=1, checkpoint=str(weights),
+                                out_dir=tmp_path / "run")
+    config, _, checkpoint = request.run_config()
+    worker = request.worker_config(config, checkpoint, tmp_path / "run")
+    build_policy(worker)  # the same weights: built
+    weights.write_bytes(b"a trainer's newer weights")
+    with pytest.raises(EvaluationError, match="changed during the run"):
+        build_policy(worker)

@@ -190,7 +190,8 @@ class EvaluationRequest:
         from :meth:`run_config`, ``out`` from :meth:`run_dir`)."""
         return WorkerConfig(
             policy=self.policy, suite=config.suite, out_dir=str(out), checkpoint=checkpoint,
-            variant=self.variant, policy_kwargs=dict(config.policy_kwargs), record=self.record,
+            checkpoint_sha256=config.checkpoint_sha256, variant=self.variant,
+            policy_kwargs=dict(config.policy_kwargs), record=self.record,
             max_steps=self.max_steps, seed=self.seed, image_size=self.image_size,
             env_factory=self.env_factory or DEFAULT_ENV_FACTORY,
             episode_fn=self.episode_fn or (DEFAULT_EPISODE_FN if self.envs_per_worker == 1

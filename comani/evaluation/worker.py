@@ -21,7 +21,7 @@ from typing import Any
 
 from comani.errors import CoManiError
 from comani.evaluation.errors import InfrastructureError, PolicyTimeoutError
-from comani.evaluation.records import ERROR_STATUS, REPLAYS_DIR, DiskFullError
+from comani.evaluation.records import ERROR_STATUS, REPLAYS_DIR, DiskFullError, sha256_of
 from comani.evaluation.seeding import seed_everything
 from comani.evaluation.stepwise import Stepwise, is_stepwise, plain, relay
 from comani.importing import load_target
@@ -67,6 +67,9 @@ class WorkerConfig:
     suite: str
     out_dir: str
     checkpoint: str | None = None
+    #: The checkpoint's content hash when the run began (its records name it): a policy built
+    #: later (a worker's first episode, a rebuild after a timeout) must load the same weights.
+    checkpoint_sha256: str | None = None
     variant: str | None = None
     policy_kwargs: Mapping[str, Any] = field(default_factory=dict)
     record: str = "none"
@@ -98,6 +101,14 @@ def build_policy(config: WorkerConfig) -> Any:
     policy that cannot be built, or is no policy, is an :class:`EvaluationError`."""
     from comani.policy_registry import make_policy
 
+    if config.checkpoint is not None and config.checkpoint_sha256 is not None:
+        now = sha256_of(config.checkpoint)
+        if now != config.checkpoint_sha256:
+            raise EvaluationError(
+                f"checkpoint {config.checkpoint} changed during the run (sha256 "
+                f"{config.checkpoint_sha256[:12]} when it began, {str(now)[:12]} now): the "
+                "records name the first weights; restore them, or evaluate the new ones into "
+                "another --out")
     try:
         if config.isolated:
             from comani.evaluation.isolation import start_isolated_policy
