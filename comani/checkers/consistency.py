@@ -106,6 +106,12 @@ class _Path:
         return total
 
 
+def _held(trajectory: Sequence[WorldState], patient: Entity, th: Thresholds) -> np.ndarray:
+    """Per state: the patient between the fingers, the fingers apart (a grasp)."""
+    return np.array([patient.value in s.pinched and s.gripper_opening >= th.grasp_min_opening
+                     for s in trajectory])
+
+
 def _path(trajectory: Sequence[WorldState], patient: Entity, th: Thresholds) -> _Path:
     supports = _initial_supports(trajectory, patient)
     xy = np.array([s.poses[patient].pos[:2] for s in trajectory])
@@ -114,8 +120,7 @@ def _path(trajectory: Sequence[WorldState], patient: Entity, th: Thresholds) -> 
     on = np.array([abs(r) <= th.support_max_rise or any(s.touching(patient, sup)
                                                         for sup in supports)
                    for s, r in zip(trajectory, rise, strict=True)])
-    held = np.array([patient.value in s.pinched and s.gripper_opening >= th.grasp_min_opening
-                     for s in trajectory])
+    held = _held(trajectory, patient, th)
     pushed = np.array([s.touched_by_robot(patient) for s in trajectory])
 
     def either(flags: np.ndarray) -> np.ndarray:
@@ -147,9 +152,8 @@ def put_consistent(trajectory: Sequence[WorldState], patient: Entity,
     # Carried in the fingers: from the first to the last state lifted, off the support *and*
     # held. Net distances, against the net displacement: shaking the object in the air while
     # held adds path, not carry, so it cannot dilute a throw or a push on top of the target.
-    held_states = np.array([patient.value in s.pinched
-                            and s.gripper_opening >= th.grasp_min_opening for s in trajectory])
-    held_lifted = np.flatnonzero(off_support & (rise >= th.put_min_lift) & held_states)
+    held_lifted = np.flatnonzero(off_support & (rise >= th.put_min_lift)
+                                 & _held(trajectory, patient, th))
     held_carry = _horizontal(trajectory[held_lifted[0]], trajectory[held_lifted[-1]], patient) \
         if held_lifted.size else 0.0
     displacement = _horizontal(trajectory[0], trajectory[-1], patient)
