@@ -178,6 +178,7 @@ def evaluate(
 ) -> None:
     """Evaluate a policy on a suite under the paper's protocol; resumable, parallel."""
     from rich.console import Console
+    from rich.markup import escape
 
     resolved_device = use_device(device)
 
@@ -199,13 +200,14 @@ def evaluate(
         request, progress=rich_progress(evaluate_columns) if progress else NoProgress)
     console = Console()
     rate = "--" if summary.finished == 0 else f"{100 * summary.success_rate:.1f}%"
-    console.print(f"[bold]{summary.finished}/{summary.planned}[/] episodes in {summary.out_dir} "
+    console.print(f"[bold]{summary.finished}/{summary.planned}[/] episodes in "
+                  f"{escape(str(summary.out_dir))} "
                   f"(ran {summary.ran}, {summary.skipped} already done); SR {rate}")
     if summary.errors:
         errors = ", ".join(f"{kind} x{count}" for kind, count in sorted(summary.errors.items()))
         console.print(f"[yellow]episodes that failed with an error:[/] {errors} (reasons in "
                       "episodes.jsonl, result.error)")
-    console.print(f"tables: comani table {summary.out_dir}")
+    console.print(f"tables: comani table {escape(str(summary.out_dir))}")
     if summary.unevaluated:
         kinds = "; ".join(f"{kind} x{count}: {summary.not_evaluated_reasons[kind]}"
                           for kind, count in sorted(summary.not_evaluated.items()))

@@ -132,13 +132,15 @@ def _warn_not_evaluated(not_evaluated) -> None:
 
 
 def _print_terminal(console, result_tables, episodes, metric: str | None) -> None:
+    from rich.markup import escape  # run labels carry [path] tails, not markup
+
     from comani import tables
 
     for result in result_tables:
         for rich_table in tables.to_rich(result, width=console.width):
             console.print(rich_table)
         for note in result.notes:
-            console.print(f"[dim]{note}[/dim]")
+            console.print(f"[dim]{escape(note)}[/dim]")
         if episodes is not None and (episodes["suite"] == result.suite.value).any():
             console.print(tables.intervals_table(episodes, result.suite, metric))
             switches = tables.switch_table(episodes) if result.suite.value == "seq" else None
@@ -147,6 +149,8 @@ def _print_terminal(console, result_tables, episodes, metric: str | None) -> Non
 
 
 def _print_comparisons(console, episodes, metric: str | None) -> None:
+    from rich.markup import escape
+
     from comani import metrics, tables
     from comani.tasks import Suite
 
@@ -160,12 +164,12 @@ def _print_comparisons(console, episodes, metric: str | None) -> None:
         for other in runs[1:]:
             pair = part[part["run"].isin([runs[0], other])]
             for note in tables.differing_settings(pair):
-                console.print(f"[yellow]{Suite(suite_name).title}: {note}[/yellow]")
+                console.print(f"[yellow]{Suite(suite_name).title}: {escape(note)}[/yellow]")
             try:
                 result = metrics.paired_comparison(part[part["run"] == runs[0]],
                                                    part[part["run"] == other], wanted)
             except ValueError as exc:
-                console.print(f"[yellow]{suite_name}: {exc}[/yellow]")
+                console.print(f"[yellow]{suite_name}: {escape(str(exc))}[/yellow]")
                 continue
             unmatched = result.unmatched_a + result.unmatched_b
             extra = f" ({unmatched} unpaired episodes ignored)" if unmatched else ""

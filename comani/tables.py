@@ -286,14 +286,16 @@ def build_table(
         notes.append(f"({UNKNOWN_TRAINING_NOTE}): the policy carries no training provenance "
                      "(remote or plug-in), so OOD cells could not be checked for leakage.")
     if episodes is not None and not episodes.empty:
-        notes += differing_settings(episodes)
+        notes += differing_settings(episodes) + off_protocol(episodes)
     notes.append("Means weight every task equally; task numbers are paper indices (Table I).")
     return ResultTable(title, suite, columns, rows, switch_column, notes)
 
 
 #: Recorded settings that change what a rate means; runs side by side that differ in one are
 #: named, so a reader does not compare rules (or perception) while believing to compare policies.
-JUDGING_SETTINGS = {"checkers_version": "checkers version", "perception": "perception"}
+JUDGING_SETTINGS = {"checkers_version": "checkers version", "perception": "perception",
+                    "scenes": "initial states (scene set)", "budget": "step budget",
+                    "world": "environment or rollout", "image_size": "image size"}
 
 
 def differing_settings(episodes: pd.DataFrame) -> list[str]:
@@ -307,6 +309,21 @@ def differing_settings(episodes: pd.DataFrame) -> list[str]:
                            for run, values in per_run.items())
         notes.append(f"Not like for like: the runs differ in {name} ({listed}); their rates "
                      f"were judged or observed differently, not only by different policies.")
+    return notes
+
+
+def off_protocol(episodes: pd.DataFrame) -> list[str]:
+    """A note per run played with another step budget or in an injected world: its rates do not
+    measure what the protocol's (and the paper's) do."""
+    notes = []
+    for run, part in episodes.groupby("run", sort=False):
+        changed = [f"{name} {value}" for column, default, name in (
+            ("budget", metrics.PROTOCOL_BUDGET, "budget"),
+            ("world", metrics.PROTOCOL_WORLD, "world"))
+            if column in part for value in part[column].unique() if value != default]
+        if changed:
+            notes.append(f"{run} was not played under CoMani's protocol ({'; '.join(changed)}): "
+                         "its rates are not comparable with protocol runs or the paper's.")
     return notes
 
 

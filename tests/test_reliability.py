@@ -149,6 +149,8 @@ def test_policy_faults_stay_episode_failures(tmp_path: Path) -> None:
     ({"image_size": 64}, "image_size: 128 there, 64 now"),
     ({"switch": "ss"}, "switch"),
     ({"variant": "noisy"}, "variant"),
+    # an injected world, then CoMani's simulator: two worlds in one SR
+    ({"env_factory": None}, "env_factory: 'comani.evaluation.fakes:make_env' there, None now"),
 ])
 def test_resume_with_other_settings_is_refused_and_run_json_kept(
         tmp_path: Path, change: dict[str, Any], named: str) -> None:
@@ -159,6 +161,18 @@ def test_resume_with_other_settings_is_refused_and_run_json_kept(
     assert named in str(info.value)
     assert (tmp_path / RUN_FILE).read_bytes() == before
     assert len(read_episodes(tmp_path / EPISODES_FILE)) == 3
+
+
+def test_injected_functions_are_named_alike_from_python_and_the_cli() -> None:
+    from comani.evaluation.request import injected
+    from comani.evaluation.worker import DEFAULT_ENV_FACTORY, DEFAULT_EPISODE_FN
+
+    assert injected(fakes.make_env, DEFAULT_ENV_FACTORY) == "comani.evaluation.fakes:make_env"
+    assert injected("comani.evaluation.fakes:make_env", DEFAULT_ENV_FACTORY) == \
+        "comani.evaluation.fakes:make_env"
+    from comani.evaluation.rollout import run_episode  # CoMani's own is recorded as nothing
+    assert injected(run_episode, DEFAULT_EPISODE_FN) is None
+    assert injected(None, DEFAULT_ENV_FACTORY) is None
 
 
 def test_records_judged_by_other_checkers_are_not_resumed_into(tmp_path: Path) -> None:
@@ -294,6 +308,24 @@ def test_a_finished_run_is_resumed_and_tabled_without_writing(tmp_path: Path) ->
     code, _, _ = cli("table", str(tmp_path))
     assert code == 0
     assert {p.name: p.stat().st_mtime_ns for p in tmp_path.iterdir()} == before
+
+
+def test_a_grown_run_says_so_in_run_json_and_keeps_its_identity(tmp_path: Path) -> None:
+    run_fake(tmp_path, tasks="0-2", trials=1)
+    first = json.loads((tmp_path / RUN_FILE).read_text())
+    run_fake(tmp_path, tasks="0-2", trials=2)  # more trials
+    run_fake(tmp_path, tasks="1,3", trials=1)  # another task
+    grown = json.loads((tmp_path / RUN_FILE).read_text())
+    assert grown["trials"] == 2 and grown["tasks"] == [0, 1, 2, 3]
+    assert len(grown["task_code_ids"]) == 4 and grown["task_code_ids"][:3] == \
+        first["task_code_ids"]
+    assert {k: v for k, v in grown.items() if k not in ("tasks", "task_code_ids", "trials")} \
+        == {k: v for k, v in first.items() if k not in ("tasks", "task_code_ids", "trials")}
+    before = (tmp_path / RUN_FILE).read_bytes()
+    run_fake(tmp_path, tasks="4", trials=1)  # a task that plays, inside the widest trials
+    run_fake(tmp_path, tasks="0", trials=2)  # a subset: nothing to play, nothing rewritten
+    assert json.loads((tmp_path / RUN_FILE).read_text())["tasks"] == [0, 1, 2, 3, 4]
+    assert json.loads(before)["tasks"] == [0, 1, 2, 3]
 
 
 # ------------------------------------------------------------------ 13: portable records

@@ -7,6 +7,7 @@ from __future__ import annotations
 import ast
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -17,7 +18,13 @@ from typing import Any
 import pytest
 
 from comani.evaluation import fakes
-from comani.evaluation.records import EPISODES_FILE, LOCK_FILE, RUN_FILE, RunLockedError
+from comani.evaluation.records import (
+    EPISODES_FILE,
+    LOCK_FILE,
+    RUN_FILE,
+    RunConflictError,
+    RunLockedError,
+)
 from comani.evaluation.request import EvaluationRequest
 from comani.evaluation.runner import evaluate, evaluate_request
 from comani.evaluation.worker import EvaluationError
@@ -177,9 +184,11 @@ def test_a_generation_left_by_the_previous_code_resumes(tmp_path: Path) -> None:
     assert not (parts / "LOCK").exists()
 
 
-def test_an_evaluation_left_by_the_previous_code_resumes(tmp_path: Path) -> None:
-    """A committed run (run.json and records written before the redesign) resumes: an episode
-    removed from it is played again under the stored identity and nothing else is."""
+def test_a_committed_simulator_run_is_not_extended_in_a_stand_in_world(tmp_path: Path) -> None:
+    """A committed run (records of CoMani's simulator, written before runs named their world)
+    resumed with an injected env factory is refused, and nothing is written: the stand-in's
+    episodes would be counted in the simulator's SR. (Resuming committed runs on the simulator
+    itself, an episode removed and played again: tests/test_records_bit_equal.py.)"""
     import shutil
 
     committed = REPO / "results" / "runs" / "scripted-mod"
@@ -191,16 +200,15 @@ def test_an_evaluation_left_by_the_previous_code_resumes(tmp_path: Path) -> None
     lines = (run / EPISODES_FILE).read_text().splitlines(keepends=True)
     (run / EPISODES_FILE).write_text("".join(lines[1:]))
     (run / LOCK_FILE).write_text("999999999")  # a LOCK its killed writer left
-    dead_episode = json.loads(lines[0])
+    before = {p.name: p.read_bytes() for p in run.iterdir()}
     tasks = ",".join(map(str, stored["tasks"]))
     request = EvaluationRequest("scripted", "mod", tasks=tasks, trials=stored["trials"],
                                 seed=stored["seed"], out_dir=run, **FAKES)
-    summary = evaluate_request(request, progress=NoProgress)
-    assert summary.ran == 1 and summary.skipped == summary.planned - 1
-    replayed = json.loads((run / EPISODES_FILE).read_text().splitlines()[-1])
-    assert (replayed["paper_index"], replayed["init_index"]) == (
-        dead_episode["paper_index"], dead_episode["init_index"])
-    assert (run / RUN_FILE).read_text() == (committed / RUN_FILE).read_text()  # never rewritten
+    with pytest.raises(RunConflictError,
+                       match=re.escape("env_factory: None there, "
+                                       "'comani.evaluation.fakes:make_env' now")):
+        evaluate_request(request, progress=NoProgress)
+    assert {p.name: p.read_bytes() for p in run.iterdir()} == before
 
 
 # ------------------------------------------------------------------------------ the request

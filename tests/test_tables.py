@@ -262,18 +262,41 @@ def test_runs_judged_by_different_checkers_are_flagged(tmp_path):
     and --compare says so before its paired test."""
     runs = []
     for name, version in (("new", "3"), ("old", None)):
-        records = metrics.synthetic_run(Suite.MOD, 0.5, episodes_per_task=2, policy=name)
+        records = metrics.synthetic_run(Suite.MOD, 0.5, episodes_per_task=2,
+                                        policy="graphpoint")
         runs.append(metrics.write_run(tmp_path / name, [replace(r, checkers_version=version)
                                                         for r in records]))
     table = tables.build_table(metrics.load_runs(runs), Suite.MOD)
     (note,) = [n for n in table.notes if "Not like for like" in n]
-    assert "checkers version (new ES: 3; old ES: 1)" in note
+    named = "checkers version (graphpoint ES [new]: 3; graphpoint ES [old]: 1)"
+    assert named in note
     same = tables.build_table(metrics.load_runs(runs[:1]), Suite.MOD)
     assert not any("Not like for like" in n for n in same.notes)
     shown = CliRunner().invoke(_app(), ["table", *map(str, runs), "--compare"],
                                env={"COLUMNS": "200"})
     assert shown.exit_code == 0, shown.output
-    assert "CoMani-Mod: Not like for like" in " ".join(shown.output.split())
+    printed = " ".join(shown.output.split())
+    assert "CoMani-Mod: Not like for like" in printed
+    assert named in printed  # the labels' [dir] tails are data, not Rich markup
+
+
+def test_runs_off_the_protocol_are_named_and_budgets_side_by_side_flagged(tmp_path):
+    """A run with another step budget or in an injected world says so in every table it is
+    in; two runs with different budgets are not like for like."""
+    runs = []
+    for name, config in (("protocol", {}), ("longer", {"max_steps": 5000}),
+                         ("stand_in", {"env_factory": "mine:make_env"})):
+        records = metrics.synthetic_run(Suite.MOD, 0.5, episodes_per_task=2, policy=name)
+        runs.append(metrics.write_run(tmp_path / name, [replace(r, config=config)
+                                                        for r in records]))
+    notes = tables.build_table(metrics.load_runs(runs), Suite.MOD).notes
+    off = [n for n in notes if "not played under CoMani's protocol" in n]
+    assert len(off) == 2, notes
+    assert "longer ES was not played under CoMani's protocol (budget 5000 steps)" in off[0]
+    assert "(world mine:make_env)" in off[1]
+    assert any("step budget" in n and "Not like for like" in n for n in notes), notes
+    alone = tables.build_table(metrics.load_runs(runs[:1]), Suite.MOD).notes
+    assert not any("protocol" in n or "Not like for like" in n for n in alone), alone
 
 
 def test_cli_reports_a_bad_record_with_its_line(tmp_path):

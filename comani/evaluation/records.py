@@ -1,10 +1,11 @@
 """What an evaluation run writes to disk, and how a rerun finds what is already done.
 
-A run directory holds ``run.json`` (the run's identity, written once by the run that played its
-first episode and never rewritten), ``episodes.jsonl`` (one JSON line per finished episode,
-appended as each one finishes) and, while an evaluation writes to it, ``LOCK``. Records are
-append-only and flushed to disk one by one, so ``kill -9`` loses at most the episode in flight
-and at worst leaves a truncated last line, which the writer cuts off before it appends.
+A run directory holds ``run.json`` (the run's identity, written by the run that played its
+first episode; a later resume only widens its plan, the tasks and trials asked),
+``episodes.jsonl`` (one JSON line per finished episode, appended as each one finishes) and,
+while an evaluation writes to it, ``LOCK``. Records are append-only and flushed to disk one by
+one, so ``kill -9`` loses at most the episode in flight and at worst leaves a truncated last
+line, which the writer cuts off before it appends.
 
 Every record carries the run's identity (:meth:`RunConfig.identity`: every setting that can
 change a result). A rerun appends only when its identity equals that of run.json and of every
@@ -64,6 +65,7 @@ from comani.run_dir import (
 )
 from comani.run_dir import run_lock as shared_run_lock
 from comani.sim.perception_spec import DEFAULT_SPEC, LEGACY_SPEC
+from comani.sim.scene_sets import LEGACY_SCENE_DIGESTS, recorded_scenes
 
 REPLAYS_DIR = "replays"
 #: Where relative checkpoint paths in records start from: the checkout holding this package.
@@ -144,6 +146,18 @@ class RunConfig:
     #: The goal predicates and action checkers that judged the episodes; records written before
     #: it was recorded were judged by version 1.
     checkers_version: str = identity_field(CHECKERS_VERSION, legacy="1")
+    #: The initial states trial k starts from: the digest of the suite's scene set
+    #: (:meth:`SceneSet.digest`). Written only when it is not the set shipped when the field was
+    #: added (:data:`LEGACY_SCENE_DIGESTS`), which is what a record without it played; so a
+    #: regenerated scene file cannot be resumed into, or paired with, runs of the shipped one.
+    scenes: str | None = field(default=None, metadata={"identity": True, "legacy": None,
+                                                       "write_default": False})
+    #: An injected world (``--env-factory``) as ``"module:attribute"``; None is CoMani's
+    #: simulator (written only when injected, so records of the simulator are unchanged). A
+    #: resume without the injection would mix two worlds in one SR. The episode function is not
+    #: identity: its plain and stepwise forms (unbatched and ``--envs-per-worker``) must write
+    #: the same records.
+    env_factory: str | None = identity_field(None, write_default=False)
     comani_version: str = __version__
     #: The device the policy was asked to run on (``--device``), written only when chosen (so
     #: records made without it stay as they were). Not identity: a run may resume on another
@@ -159,12 +173,15 @@ class RunConfig:
         out = {f.name: _plain(getattr(self, f.name)) for f in fields(self)
                if f.metadata.get("identity")}
         out["checkpoint"] = self.checkpoint_id
+        out["scenes"] = recorded_scenes({"suite": self.suite, "scenes": self.scenes})
         return out
 
     def to_dict(self) -> dict[str, Any]:
         out = asdict(self)
         out["tasks"] = list(self.tasks)
         out["task_code_ids"] = list(self.task_code_ids)
+        if self.scenes == LEGACY_SCENE_DIGESTS.get(self.suite):
+            out["scenes"] = None  # the shipped set: what a record without the field played
         for f in fields(self):  # fields written only where they change what was run
             if not f.metadata.get("write_default", True) and out[f.name] == f.default:
                 del out[f.name]
@@ -176,6 +193,7 @@ def identity_of(config: Mapping[str, Any]) -> dict[str, Any]:
     out = {f.name: _plain(config.get(f.name, f.metadata["legacy"])) for f in fields(RunConfig)
            if f.metadata.get("identity")}
     out["checkpoint"] = config.get("checkpoint_sha256") or config.get("checkpoint")
+    out["scenes"] = recorded_scenes(config)
     return out
 
 
@@ -237,20 +255,50 @@ def check_run_identity(out_dir: Path, config: RunConfig,
         sources.append((f"{out_dir / EPISODES_FILE} record {number}",
                         record.get("config") or record))
     for where, stored in sources:
-        check_same_run(out_dir, identity_of(stored), now, fix=IDENTITY_FIX,
-                       error=RunConflictError, source=where)
+        before = identity_of(stored)
+        fix = IDENTITY_FIX
+        if before["scenes"] != now["scenes"]:
+            fix = (f"the {now['suite']} scene file is not the one this run started from: restore "
+                   "it (`git checkout comani/data/scenes`) to resume, or pass another --out to "
+                   "start a new run")
+        check_same_run(out_dir, before, now, fix=fix, error=RunConflictError, source=where)
 
 
 def write_run_file(out_dir: Path, config: RunConfig) -> None:
-    """Write run.json for a run whose first episode is about to be recorded; never rewrite one
-    that already describes recorded episodes (they were checked to be this run)."""
+    """Write run.json for a run whose first episode is about to be recorded.
+
+    One that already describes recorded episodes keeps every field as written (they were
+    checked to be this run) except the plan: a resume that asks for more tasks or trials widens
+    ``tasks``/``task_code_ids``/``trials`` to the widest plan asked, so run.json never describes
+    a smaller run than its directory holds.
+    """
     run_file = out_dir / RUN_FILE
+    content = config.to_dict()
     if run_file.exists() and read_episodes(out_dir / EPISODES_FILE):
-        return
+        stored = read_identity(run_file, error=RunConflictError)
+        content = widened_plan(stored, content) if stored is not None else None
+        if content is None:
+            return
     try:
-        write_atomically(run_file, json.dumps(config.to_dict(), indent=2) + "\n")
+        write_atomically(run_file, json.dumps(content, indent=2) + "\n")
     except OSError as exc:
         raise write_error(exc, run_file) from None
+
+
+def widened_plan(stored: Mapping[str, Any], now: Mapping[str, Any]) -> dict[str, Any] | None:
+    """``stored`` with the tasks and trials of ``now`` added (the tasks in the order first
+    asked, ``trials`` the most asked of any); None when ``now`` asks for nothing more."""
+    tasks = list(stored.get("tasks") or [])
+    code_ids = list(stored.get("task_code_ids") or [])
+    for task, code_id in zip(now.get("tasks") or [], now.get("task_code_ids") or [],
+                             strict=True):
+        if task not in tasks:
+            tasks.append(task)
+            code_ids.append(code_id)
+    trials = max(int(stored.get("trials") or 0), int(now.get("trials") or 0))
+    if tasks == list(stored.get("tasks") or []) and trials == stored.get("trials"):
+        return None
+    return {**stored, "tasks": tasks, "task_code_ids": code_ids, "trials": trials}
 
 
 def run_lock(out_dir: Path) -> AbstractContextManager[None]:

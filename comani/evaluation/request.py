@@ -25,8 +25,10 @@ from comani.evaluation.worker import (
     EvaluationError,
     WorkerConfig,
 )
+from comani.importing import target_name
 from comani.protocol import declared_point_mode
 from comani.sim.perception_spec import parse_perception
+from comani.sim.scene_sets import SceneFileError, load_scene_set
 from comani.tasks import Suite, Task, parse_task_list
 
 #: Trials per task in the paper (Sec. V): 30 per atomic task, 20 per sequence.
@@ -173,6 +175,10 @@ class EvaluationRequest:
         if checkpoint is not None and Path(checkpoint).exists():
             checkpoint = str(Path(checkpoint).resolve())
             stored, sha = portable_path(checkpoint), sha256_of(checkpoint)
+        try:  # which initial states "trial k" means (identity: a regenerated file is not this run)
+            scenes = load_scene_set(suite).digest()
+        except SceneFileError as exc:
+            raise EvaluationError(str(exc)) from None
         config = RunConfig(
             policy=self.policy, suite=suite.value,
             tasks=tuple(t.paper_index.value for t in chosen),
@@ -181,7 +187,8 @@ class EvaluationRequest:
             checkpoint_sha256=sha, variant=self.variant, record=self.record,
             max_steps=self.max_steps, image_size=self.image_size,
             policy_kwargs=dict(self.policy_kwargs), perception=self.perception_name,
-            point_mode=point_mode, device=self.device)
+            point_mode=point_mode, device=self.device, scenes=scenes,
+            env_factory=injected(self.env_factory, DEFAULT_ENV_FACTORY))
         return config, chosen, checkpoint
 
     def worker_config(self, config: RunConfig, checkpoint: str | None, out: Path
@@ -199,3 +206,11 @@ class EvaluationRequest:
             policy_timeout_s=self.policy_timeout, perception=config.perception,
             point_mode=config.point_mode, isolated=self.isolated,
             envs_per_worker=self.envs_per_worker)
+
+
+def injected(target: Callable[..., Any] | str | None, *own: str) -> str | None:
+    """The name of a user's env factory (or episode function); None for none or CoMani's own."""
+    if target is None:
+        return None
+    name = target_name(target)
+    return None if name in own else name

@@ -17,6 +17,8 @@ from comani.episode_records import RecordError
 from comani.metrics.failures import classify_failure, failure_counts, top_reasons
 from comani.metrics.loading import (
     ERROR_COLUMNS,
+    PROTOCOL_BUDGET,
+    PROTOCOL_WORLD,
     load_error_records,
     load_records,
     load_run,
@@ -54,7 +56,8 @@ from comani.metrics.statistics import (
 from comani.metrics.synthetic import synthetic_episode, synthetic_run, write_run
 
 __all__ = [
-    "ATOMIC_AGGREGATES", "BINARY_METRICS", "ERROR_COLUMNS", "SEQ_AGGREGATES", "SWITCH_OUTCOMES",
+    "ATOMIC_AGGREGATES", "BINARY_METRICS", "ERROR_COLUMNS", "PROTOCOL_BUDGET", "PROTOCOL_WORLD",
+    "SEQ_AGGREGATES", "SWITCH_OUTCOMES",
     "TASK_METRICS", "PairedComparison", "RecordError", "aggregate_groups", "aggregate_means",
     "aggregate_names", "classify_failure", "classify_switches", "failure_counts",
     "load_error_records", "load_records",

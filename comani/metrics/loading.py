@@ -29,6 +29,7 @@ from comani.errors import CoManiFileNotFoundError, CoManiValueError
 from comani.metrics.failures import classify_failure
 from comani.metrics.rates import classify_switches, ordered_prefix_length
 from comani.sim.perception_spec import LEGACY_SPEC
+from comani.sim.scene_sets import recorded_scenes
 from comani.tasks import CodeId, PaperIndex, Suite, Task, get_task
 
 
@@ -110,6 +111,13 @@ def parse_record(raw: Any, where: str) -> dict[str, Any]:
         # so tables can say when the runs they put side by side differ in either
         "checkers_version": str(record.checkers_version or "1"),
         "perception": str((record.config or {}).get("perception", LEGACY_SPEC)),
+        # the step budget and the world played in (CoMani's protocol: the suite's budget on
+        # its simulator), so a table can say when a run was not played under the protocol
+        "budget": protocol_budget((record.config or {}).get("max_steps")),
+        "world": injected_world(record.config or {}),
+        "image_size": int((record.config or {}).get("image_size", 128)),
+        # which initial states trial k started from (a paired test needs the same ones)
+        "scenes": recorded_scenes({**(record.config or {}), "suite": task.suite.value}),
         "training_data": str(record.training_data or "unrecorded"),
         "switches": classify_switches(result),
         # why it failed (comani.metrics.failures): None for an ACSR success
@@ -119,6 +127,21 @@ def parse_record(raw: Any, where: str) -> dict[str, Any]:
         "wall_time": result.get("wall_time"),
         "source": where,
     }
+
+
+#: The ``budget`` and ``world`` of a run played under CoMani's protocol.
+PROTOCOL_BUDGET = "the suite's"
+PROTOCOL_WORLD = "CoMani's simulator"
+
+
+def protocol_budget(max_steps: Any) -> str:
+    """``--max-steps`` as a table names it (None: the suite's budget)."""
+    return PROTOCOL_BUDGET if max_steps is None else f"{int(max_steps)} steps"
+
+
+def injected_world(config: Mapping[str, Any]) -> str:
+    """The injected ``--env-factory`` of a record's config, or the protocol's simulator."""
+    return str(config.get("env_factory") or PROTOCOL_WORLD)
 
 
 def parse_error_record(raw: Any, where: str) -> dict[str, Any]:

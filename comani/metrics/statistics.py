@@ -117,6 +117,10 @@ def paired_comparison(a: pd.DataFrame, b: pd.DataFrame, metric: str = "sr") -> P
             raise CoManiValueError(f"paired_comparison takes one run per side, got {list(runs)}")
         names.append(str(runs[0]))
     key = ["suite", "code_id", "init_index"]
+    shared = a[key].merge(b[key], on=key)
+    if "scenes" in a and "scenes" in b:
+        # trial k means initial state k of a scene set: episodes of two sets are not pairs
+        key.append("scenes")
 
     def outcome(frame: pd.DataFrame) -> pd.DataFrame:
         hit = frame[column] if column else sr_k_ordered_prefix(frame, prefix_k)
@@ -126,6 +130,11 @@ def paired_comparison(a: pd.DataFrame, b: pd.DataFrame, metric: str = "sr") -> P
                               indicator=True)
     paired = merged[merged["_merge"] == "both"]
     if paired.empty:
+        sets = sorted(set(a.get("scenes", ())) | set(b.get("scenes", ())))
+        if len(shared) and len(sets) > 1:
+            raise CoManiValueError(
+                f"{names[0]!r} and {names[1]!r} started from different initial states (scene "
+                f"sets {', '.join(sets)}); a paired test needs runs of the same scene set")
         raise CoManiValueError(
             f"{names[0]!r} and {names[1]!r} share no (suite, code_id, init_index) episode; "
             "compare runs evaluated on the same suite and initial states"

@@ -9,7 +9,9 @@ drawing and validating new sets is :mod:`comani.sim.scene_generation`.
 
 from __future__ import annotations
 
+import hashlib
 import json
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -23,6 +25,11 @@ from comani.tasks.vocabulary import Entity, Suite
 #: Bump when the file format or the generator changes what a state means.
 SCENE_VERSION = 1
 
+#: The scene sets every run played before runs recorded theirs (``RunConfig.scenes``): the
+#: files shipped since 2026-12-13, unchanged since. Hard-coded, not read from today's files, so
+#: a regenerated file cannot make an old record claim the new states.
+LEGACY_SCENE_DIGESTS = {"mod": "9e84b62c957a5cc3", "act": "aba1365e8020cf49",
+                        "seq": "8651a13b2ffa7fb8"}
 
 
 class SceneFileError(CoManiError, RuntimeError):
@@ -78,6 +85,14 @@ class SceneSet:
                 f"regenerate with `comani scenes --suite {self.suite.value} --count N` for more"
             )
         return self.states[int(index)]
+
+    def digest(self) -> str:
+        """A short content hash of the states (not of the file's metadata): two runs whose
+        digests agree started trial k from the same initial state, so they may be paired."""
+        content = {"version": self.version, "suite": self.suite.value,
+                   "states": [s.to_dict() for s in self.states]}
+        blob = json.dumps(content, sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
     def to_dict(self) -> dict[str, object]:
         return {
@@ -137,3 +152,13 @@ def load_scene_set(suite: Suite | str, path: Path | None = None) -> SceneSet:
             raise SceneFileError(f"{path} holds {scene_set.suite.title} scenes, not {suite.title}")
         _CACHE[path] = scene_set
     return _CACHE[path]
+
+
+def recorded_scenes(config: Mapping[str, object]) -> str:
+    """The scene-set digest a run.json or a record's ``config`` names; for records written
+    before runs recorded it, the digest of the suite's file shipped then
+    (:data:`LEGACY_SCENE_DIGESTS`)."""
+    stored = config.get("scenes")
+    if stored:
+        return str(stored)
+    return LEGACY_SCENE_DIGESTS.get(str(config.get("suite")), "unrecorded")
