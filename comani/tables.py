@@ -295,7 +295,8 @@ def build_table(
 #: named, so a reader does not compare rules (or perception) while believing to compare policies.
 JUDGING_SETTINGS = {"checkers_version": "checkers version", "perception": "perception",
                     "scenes": "initial states (scene set)", "budget": "step budget",
-                    "world": "environment or rollout", "image_size": "image size"}
+                    "world": "environment", "image_size": "image size",
+                    "sim_version": "simulator version"}
 
 
 def differing_settings(episodes: pd.DataFrame) -> list[str]:

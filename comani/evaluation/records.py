@@ -64,6 +64,7 @@ from comani.run_dir import (
     write_atomically,
 )
 from comani.run_dir import run_lock as shared_run_lock
+from comani.sim.dynamics import LEGACY_SIM_VERSION
 from comani.sim.perception_spec import DEFAULT_SPEC, LEGACY_SPEC
 from comani.sim.scene_sets import LEGACY_SCENE_DIGESTS, recorded_scenes
 
@@ -158,6 +159,9 @@ class RunConfig:
     #: identity: its plain and stepwise forms (unbatched and ``--envs-per-worker``) must write
     #: the same records.
     env_factory: str | None = identity_field(None, write_default=False)
+    #: What an action does (:data:`comani.sim.dynamics.SIM_VERSION`, set by the request);
+    #: written only above the legacy version 1, so older records read as version 1.
+    sim_version: str = identity_field(LEGACY_SIM_VERSION, write_default=False)
     comani_version: str = __version__
     #: The device the policy was asked to run on (``--device``), written only when chosen (so
     #: records made without it stay as they were). Not identity: a run may resume on another

@@ -27,6 +27,7 @@ from comani.evaluation.worker import (
 )
 from comani.importing import target_name
 from comani.protocol import declared_point_mode
+from comani.sim.dynamics import SIM_VERSION
 from comani.sim.perception_spec import parse_perception
 from comani.sim.scene_sets import SceneFileError, load_scene_set
 from comani.tasks import Suite, Task, parse_task_list
@@ -188,7 +189,8 @@ class EvaluationRequest:
             max_steps=self.max_steps, image_size=self.image_size,
             policy_kwargs=dict(self.policy_kwargs), perception=self.perception_name,
             point_mode=point_mode, device=self.device, scenes=scenes,
-            env_factory=injected(self.env_factory, DEFAULT_ENV_FACTORY))
+            env_factory=injected(self.env_factory, DEFAULT_ENV_FACTORY),
+            sim_version=SIM_VERSION)
         return config, chosen, checkpoint
 
     def worker_config(self, config: RunConfig, checkpoint: str | None, out: Path

@@ -28,6 +28,7 @@ from comani.episode_records import (
 from comani.errors import CoManiFileNotFoundError, CoManiValueError
 from comani.metrics.failures import classify_failure
 from comani.metrics.rates import classify_switches, ordered_prefix_length
+from comani.sim.dynamics import LEGACY_SIM_VERSION
 from comani.sim.perception_spec import LEGACY_SPEC
 from comani.sim.scene_sets import recorded_scenes
 from comani.tasks import CodeId, PaperIndex, Suite, Task, get_task
@@ -116,6 +117,7 @@ def parse_record(raw: Any, where: str) -> dict[str, Any]:
         "budget": protocol_budget((record.config or {}).get("max_steps")),
         "world": injected_world(record.config or {}),
         "image_size": int((record.config or {}).get("image_size", 128)),
+        "sim_version": str((record.config or {}).get("sim_version", LEGACY_SIM_VERSION)),
         # which initial states trial k started from (a paired test needs the same ones)
         "scenes": recorded_scenes({**(record.config or {}), "suite": task.suite.value}),
         "training_data": str(record.training_data or "unrecorded"),

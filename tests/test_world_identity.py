@@ -1,7 +1,8 @@
-"""Trial k means initial state k of one scene set: a run, a resume and a paired test never mix
-the states of two scene files (a regenerated ``comani/data/scenes/*.json``, another seed or
-count), and records of the shipped files stay byte-identical to those written before runs
-recorded their scene set."""
+"""The world a run played in is part of its identity: the scene set (trial k means initial
+state k of one scene file; a regenerated ``comani/data/scenes/*.json`` is another) and the
+simulator's dynamics version. A run, a resume and a paired test never mix two of them, and
+records of the shipped scenes at simulator version 1 stay byte-identical to those written
+before runs recorded either. (An injected ``--env-factory``: tests/test_reliability.py.)"""
 
 from __future__ import annotations
 
@@ -135,3 +136,17 @@ def test_table_compare_names_the_scene_sets_instead_of_a_p_value(
 def test_records_without_a_digest_read_as_the_shipped_set_of_their_suite() -> None:
     assert scene_sets.recorded_scenes({"suite": "act"}) == LEGACY_SCENE_DIGESTS["act"]
     assert scene_sets.recorded_scenes({"suite": "act", "scenes": "abc"}) == "abc"
+
+
+def test_a_run_under_another_simulator_version_is_not_resumed_and_is_named_in_tables(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    run_fake(tmp_path / "v1", trials=1)
+    assert "sim_version" not in json.loads((tmp_path / "v1" / RUN_FILE).read_text())
+    monkeypatch.setattr("comani.evaluation.request.SIM_VERSION", "2")
+    with pytest.raises(RunConflictError, match="sim_version: '1' there, '2' now"):
+        run_fake(tmp_path / "v1", trials=2)
+    run_fake(tmp_path / "v2", trials=1)
+    assert json.loads((tmp_path / "v2" / RUN_FILE).read_text())["sim_version"] == "2"
+    a, b = load_run(tmp_path / "v1"), load_run(tmp_path / "v2").assign(run="other")
+    notes = differing_settings(pd.concat([a, b]))
+    assert any("simulator version" in note for note in notes), notes
