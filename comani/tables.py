@@ -316,12 +316,11 @@ def differing_settings(episodes: pd.DataFrame) -> list[str]:
 def off_protocol(episodes: pd.DataFrame) -> list[str]:
     """A note per run played with another step budget or in an injected world: its rates do not
     measure what the protocol's (and the paper's) do."""
+    protocol = {"budget": metrics.PROTOCOL_BUDGET, "world": metrics.PROTOCOL_WORLD}
     notes = []
     for run, part in episodes.groupby("run", sort=False):
-        changed = [f"{name} {value}" for column, default, name in (
-            ("budget", metrics.PROTOCOL_BUDGET, "budget"),
-            ("world", metrics.PROTOCOL_WORLD, "world"))
-            if column in part for value in part[column].unique() if value != default]
+        changed = [f"{column} {value}" for column, default in protocol.items() if column in part
+                   for value in part[column].unique() if value != default]
         if changed:
             notes.append(f"{run} was not played under CoMani's protocol ({'; '.join(changed)}): "
                          "its rates are not comparable with protocol runs or the paper's.")

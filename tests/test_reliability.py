@@ -165,14 +165,12 @@ def test_resume_with_other_settings_is_refused_and_run_json_kept(
 
 def test_injected_functions_are_named_alike_from_python_and_the_cli() -> None:
     from comani.evaluation.request import injected
-    from comani.evaluation.worker import DEFAULT_ENV_FACTORY, DEFAULT_EPISODE_FN
+    from comani.evaluation.worker import DEFAULT_ENV_FACTORY
 
-    assert injected(fakes.make_env, DEFAULT_ENV_FACTORY) == "comani.evaluation.fakes:make_env"
-    assert injected("comani.evaluation.fakes:make_env", DEFAULT_ENV_FACTORY) == \
-        "comani.evaluation.fakes:make_env"
-    from comani.evaluation.rollout import run_episode  # CoMani's own is recorded as nothing
-    assert injected(run_episode, DEFAULT_EPISODE_FN) is None
-    assert injected(None, DEFAULT_ENV_FACTORY) is None
+    assert injected(fakes.make_env) == "comani.evaluation.fakes:make_env"
+    assert injected("comani.evaluation.fakes:make_env") == "comani.evaluation.fakes:make_env"
+    assert injected(DEFAULT_ENV_FACTORY) is None  # CoMani's own is recorded as nothing
+    assert injected(None) is None
 
 
 def test_records_judged_by_other_checkers_are_not_resumed_into(tmp_path: Path) -> None:

@@ -151,8 +151,7 @@ class RunConfig:
     #: (:meth:`SceneSet.digest`). Written only when it is not the set shipped when the field was
     #: added (:data:`LEGACY_SCENE_DIGESTS`), which is what a record without it played; so a
     #: regenerated scene file cannot be resumed into, or paired with, runs of the shipped one.
-    scenes: str | None = field(default=None, metadata={"identity": True, "legacy": None,
-                                                       "write_default": False})
+    scenes: str | None = identity_field(None, write_default=False)
     #: An injected world (``--env-factory``) as ``"module:attribute"``; None is CoMani's
     #: simulator (written only when injected, so records of the simulator are unchanged). A
     #: resume without the injection would mix two worlds in one SR. The episode function is not

@@ -189,7 +189,7 @@ class EvaluationRequest:
             max_steps=self.max_steps, image_size=self.image_size,
             policy_kwargs=dict(self.policy_kwargs), perception=self.perception_name,
             point_mode=point_mode, device=self.device, scenes=scenes,
-            env_factory=injected(self.env_factory, DEFAULT_ENV_FACTORY),
+            env_factory=injected(self.env_factory),
             sim_version=SIM_VERSION)
         return config, chosen, checkpoint
 
@@ -210,9 +210,7 @@ class EvaluationRequest:
             envs_per_worker=self.envs_per_worker)
 
 
-def injected(target: Callable[..., Any] | str | None, *own: str) -> str | None:
-    """The name of a user's env factory (or episode function); None for none or CoMani's own."""
-    if target is None:
-        return None
-    name = target_name(target)
-    return None if name in own else name
+def injected(env_factory: Callable[..., Any] | str | None) -> str | None:
+    """The ``module:name`` of a user's env factory; None for none or CoMani's simulator."""
+    name = None if env_factory is None else target_name(env_factory)
+    return None if name == DEFAULT_ENV_FACTORY else name

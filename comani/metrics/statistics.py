@@ -117,7 +117,6 @@ def paired_comparison(a: pd.DataFrame, b: pd.DataFrame, metric: str = "sr") -> P
             raise CoManiValueError(f"paired_comparison takes one run per side, got {list(runs)}")
         names.append(str(runs[0]))
     key = ["suite", "code_id", "init_index"]
-    shared = a[key].merge(b[key], on=key)
     if "scenes" in a and "scenes" in b:
         # trial k means initial state k of a scene set: episodes of two sets are not pairs
         key.append("scenes")
@@ -131,6 +130,7 @@ def paired_comparison(a: pd.DataFrame, b: pd.DataFrame, metric: str = "sr") -> P
     paired = merged[merged["_merge"] == "both"]
     if paired.empty:
         sets = sorted(set(a.get("scenes", ())) | set(b.get("scenes", ())))
+        shared = a[key[:3]].merge(b[key[:3]], on=key[:3])  # the same trials, other scenes?
         if len(shared) and len(sets) > 1:
             raise CoManiValueError(
                 f"{names[0]!r} and {names[1]!r} started from different initial states (scene "
