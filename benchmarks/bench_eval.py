@@ -46,7 +46,7 @@ for _path in (REPO, REPO / "benchmarks"):  # run as a script from anywhere; benc
         sys.path.insert(0, str(_path))
 
 from comani.benchmark_results import RESULTS_DIR, write_benchmark_result  # noqa: E402
-from comani.protocol import PROPRIO_KEYS  # noqa: E402
+from comani.protocol import STATE_KEYS  # noqa: E402
 from comani.tasks import parse_task_list  # noqa: E402
 
 
@@ -59,7 +59,7 @@ def hold_action(obs: dict[str, Any]) -> np.ndarray:
 
 
 def time_env_steps(env: Any, obs: dict[str, Any], steps: int, rounds: int = 3,
-                   observation_keys: frozenset[str] = PROPRIO_KEYS
+                   observation_keys: frozenset[str] = STATE_KEYS
                    ) -> dict[str, float | None]:
     """Seconds per env.step and per bare mj_step, from the same saved state.
 
@@ -68,7 +68,7 @@ def time_env_steps(env: Any, obs: dict[str, Any], steps: int, rounds: int = 3,
     the proprioceptive keys only (no rendering: :func:`time_pipeline` times the observation);
     ``observation_keys`` are the env's again afterwards.
     """
-    env.set_observation_keys(PROPRIO_KEYS)
+    env.set_observation_keys(STATE_KEYS)
     try:
         return _time_env_steps(env, obs, steps, rounds)
     finally:
@@ -149,7 +149,7 @@ def time_pipeline(env: Any, policy: Any, calls: int) -> dict[str, float]:
     """Milliseconds per policy call *including* the observation it consumes (``env.observe``
     with the policy's keys), i.e. what a deployed call costs, with the observation split into
     rendering (time inside ``env.cameras.render``) and perception (the rest of it)."""
-    keys = PROPRIO_KEYS | frozenset(getattr(policy, "observation_keys", ()))
+    keys = STATE_KEYS | frozenset(getattr(policy, "observation_keys", ()))
     policy.infer(env.observe(keys))  # warm-up: GL context, renderers, first inference
     cameras = env.cameras
     timed = env.cameras = TimedCameras(cameras)
@@ -247,13 +247,13 @@ def run_bench(suite: str = "mod", policy: str = "scripted", checkpoint: str | No
     task = parse_task_list("0", suite)[0]
     built = time.perf_counter()
     the_policy = make_policy(policy, checkpoint=checkpoint, variant=variant)
-    needs_camera = bool(frozenset(getattr(the_policy, "observation_keys", ())) - PROPRIO_KEYS)
+    needs_camera = bool(frozenset(getattr(the_policy, "observation_keys", ())) - STATE_KEYS)
     env = (make_env(suite, control=getattr(the_policy, "control", "absolute"))
            if fake else make_env(suite, camera=needs_camera,
                                  control=getattr(the_policy, "control", "absolute")))
     setup_s = time.perf_counter() - built
     try:
-        keys = PROPRIO_KEYS | frozenset(getattr(the_policy, "observation_keys", ()))
+        keys = STATE_KEYS | frozenset(getattr(the_policy, "observation_keys", ()))
         env.set_observation_keys(keys)
         obs = env.reset(task, 0)
         the_policy.reset(task.subtasks[0].instruction, task.subtasks[0])

@@ -64,6 +64,21 @@ ISOLATED_KEY = "policy_isolated"
 VOLATILE_FIELDS = frozenset({"wall_time", ISOLATED_KEY})
 
 
+#: What each registered policy read of the simulator's truth (``comani.protocol``'s privileged
+#: keys) before runs recorded it: every policy was handed it then, and only the scripted expert
+#: read it. A config without ``privileged`` stands for this; a run that matches it leaves the
+#: field out (so those records are unchanged).
+LEGACY_PRIVILEGED: dict[str, tuple[str, ...]] = {"scripted": ("object_names", "object_poses")}
+
+
+def recorded_privileged(config: Mapping[str, Any]) -> tuple[str, ...]:
+    """The privileged keys a run.json or a record's ``config`` says its policy was handed
+    (sorted); for configs written before runs recorded it, :data:`LEGACY_PRIVILEGED`."""
+    if "privileged" in config:
+        return tuple(sorted(str(k) for k in config["privileged"]))
+    return LEGACY_PRIVILEGED.get(str(config.get("policy")), ())
+
+
 class RecordError(CoManiError, ValueError):
     """An episode record that cannot be read; the message names the file, line and fix."""
 

@@ -30,7 +30,7 @@ import numpy as np
 from gymnasium import spaces
 
 from comani.errors import CoManiValueError
-from comani.protocol import ACTION_DIM, PROPRIO_KEYS
+from comani.protocol import ACTION_DIM, STATE_KEYS
 from comani.tasks.ids import PaperIndex
 from comani.tasks.registry import Subtask, Task, get_task, suite_tasks
 from comani.tasks.vocabulary import Suite
@@ -71,7 +71,7 @@ def observation_space(keys: Iterable[str], n_objects: int, image_size: int) -> s
         "cam_extrinsics": _box((4, 4)),
         "cam_intrinsics": _box((3, 3)),
     }
-    wanted = (PROPRIO_KEYS - {"object_names"}) | frozenset(keys)
+    wanted = (STATE_KEYS - {"object_names"}) | frozenset(keys)
     unknown = wanted - shapes.keys()
     if unknown:
         raise CoManiValueError(f"observation keys {sorted(unknown)} have no fixed-shape gymnasium "
@@ -116,7 +116,7 @@ class CoManiGymEnv(gymnasium.Env):
             raise CoManiValueError(f"render_mode {render_mode!r} is not supported; use 'rgb_array'")
         self.render_mode = render_mode
         self.image_size = int(image_size)
-        self._keys = frozenset(observation_keys) - PROPRIO_KEYS
+        self._keys = frozenset(observation_keys) - STATE_KEYS
         self._budget = int(max_steps or step_budget(self.task))
         self._env: Any = None  # built on first reset: compiling the scene takes seconds
         from comani.sim.model_index import POSED_ENTITIES
@@ -145,7 +145,9 @@ class CoManiGymEnv(gymnasium.Env):
                                    f"({self.task.suite.title} has {n_scenes} initial scenes)")
         self.init_index = int(init_index)
         self._close_episode()
-        self._episode = play_episode(env, _AgentDeclarations(self._keys), self.task,
+        # a gym agent gets the state too (its observation space; LeRobot's environment_state):
+        # this env records nothing, so nothing is marked (``comani evaluate`` marks runs)
+        self._episode = play_episode(env, _AgentDeclarations(self._keys | STATE_KEYS), self.task,
                                      self.init_index, max_steps=self._budget)
         self._index = -1
         kind, value = self._advance(next(self._episode))
@@ -169,7 +171,7 @@ class CoManiGymEnv(gymnasium.Env):
         self._episode = None
         terminated = bool(result.switches) and result.switches[-1].cause == "goal"
         info = self._info(subtask_switched=switched) | self._judgement(result)
-        obs = self._env.observe(self._keys | PROPRIO_KEYS)
+        obs = self._env.observe(self._keys | STATE_KEYS)
         return self._obs(obs), float(info["success"]), terminated, not terminated, info
 
     def render(self) -> np.ndarray | None:

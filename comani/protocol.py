@@ -19,9 +19,9 @@ key                    shape       meaning
 ``eef_quat``           (4,)        TCP orientation, wxyz
 ``gripper_opening``    (1,)        fingertip distance, metres
 ``joint_pos``          (7,)        arm joint angles
-``object_poses``       (K, 7)      privileged poses (pos, wxyz) in ``object_names`` order
-``object_names``       (K,)        entity names for ``object_poses``
-``knob_angle``         (1,)        stove knob hinge angle, rad
+``object_poses``       (K, 7)      privileged: object poses (pos, wxyz), ``object_names`` order
+``object_names``       (K,)        privileged: entity names for ``object_poses``
+``knob_angle``         (1,)        privileged: stove knob hinge angle, rad
 ``actor_points``       (6, 3)      gripper keypoints (root, 2 finger bases, 2 tips, TCP), camera
 ``patient_points``     (32, 3)     points sampled on the patient, camera frame
 ``target_points``      (32, 3)     points on the target (zeros for rotate), camera frame
@@ -33,7 +33,15 @@ key                    shape       meaning
 =====================  ==========  ==========================================================
 
 Only what a policy lists in :attr:`Policy.observation_keys` is guaranteed to be present: the
-evaluator renders and perceives only what someone reads.
+evaluator renders and perceives only what someone reads. The robot's own state
+(:data:`PROPRIO_KEYS`) always comes. The simulator's truth about the scene
+(:data:`PRIVILEGED_KEYS`: object poses, the knob's angle) comes only to a policy that lists it,
+and a run whose policy does is marked privileged in its identity, its records and every table
+(an oracle such as the scripted expert, never a perception result); an undeclared one is absent,
+and reading it raises a ``KeyError`` that names the fix. A registered factory that lists
+privileged keys declares the same ``observation_keys`` attribute (or an
+``declarations_of``, see :func:`declarations`), so that the run knows before a worker builds
+the policy.
 
 A policy may also declare ``point_mode`` (optional; default ``"sample"``): how its
 ``patient_points`` / ``target_points`` are perceived. ``"sample"`` draws fresh visible points at
@@ -41,8 +49,8 @@ every call (GraphPoint); ``"track"`` keeps the same surface points on each entit
 episode, moved rigidly with it (persistent correspondences, as Point Policy's tracker gives).
 The evaluator perceives with that mode and records it in the run's identity; so that the run
 knows it before a worker builds the policy, the registered factory (``make_policy``) declares
-the same attribute, or a ``point_mode_of(**factory_kwargs)`` that finds it out (the remote
-policy asks its server; :func:`declared_point_mode`).
+the same attribute, or a ``declarations_of(**factory_kwargs)`` that finds it out (the remote
+policy asks its server; :func:`declarations`).
 
 Actions are 7-vectors: absolute TCP target position (3, world), absolute orientation as an
 axis-angle vector (3, world), and the gripper command in [-1, 1] (+1 closes).
@@ -71,6 +79,7 @@ no speed-up), running each call with its episode's own state of the global RNGs.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -83,25 +92,22 @@ ACTION_DIM = 7
 POINT_MODES = ("sample", "track")
 DEFAULT_POINT_MODE = "sample"
 
-#: Keys that cost nothing to provide (read off the simulator state).
-PROPRIO_KEYS = frozenset(
-    {
-        "eef_pos",
-        "eef_quat",
-        "gripper_opening",
-        "joint_pos",
-        "object_poses",
-        "object_names",
-        "knob_angle",
-    }
-)
+#: The robot's own state: every policy gets it.
+PROPRIO_KEYS = frozenset({"eef_pos", "eef_quat", "gripper_opening", "joint_pos"})
+#: The simulator's truth about the scene: only for a policy that declares it (the run is then
+#: marked privileged), since a policy reading it needs no perception at all.
+PRIVILEGED_KEYS = frozenset({"object_poses", "object_names", "knob_angle"})
+#: What the env reads off the simulator state at no cost (every observation carries it; the
+#: evaluator hands a policy only its share, :func:`policy_view`).
+STATE_KEYS = PROPRIO_KEYS | PRIVILEGED_KEYS
 
 
 @runtime_checkable
 class Policy(Protocol):
     """What the evaluator talks to."""
 
-    #: Observation keys this policy reads (beyond the proprioceptive ones, which always come).
+    #: Observation keys this policy reads (beyond the proprioceptive ones, which always come;
+    #: privileged ones only when listed here).
     #: Optional, not part of the check: ``point_mode`` ("sample" or "track", see above).
     observation_keys: frozenset[str]
 
@@ -141,20 +147,66 @@ class PointModeError(CoManiError, ValueError):
     """A policy declares a point mode that perception does not have."""
 
 
-def declared_point_mode(policy: Any, **factory_kwargs: Any) -> str:
-    """The ``point_mode`` a policy (or its factory) declares; ``"sample"`` when it says none.
+@dataclass(frozen=True)
+class Declarations:
+    """What a policy declares that its run's identity records: how its entity points are
+    perceived and which privileged keys it is handed."""
 
-    A factory whose policies learn their mode only once built (a remote policy asks its server)
-    declares a callable ``point_mode_of(**factory_kwargs)`` instead, which the evaluator calls
-    with the run's factory arguments before any worker starts.
+    point_mode: str = DEFAULT_POINT_MODE
+    privileged: tuple[str, ...] = ()
+
+
+def declarations(policy: Any, **factory_kwargs: Any) -> Declarations:
+    """What a policy, or the factory that builds it, declares (``point_mode`` and
+    ``observation_keys`` attributes; missing ones are the defaults).
+
+    A factory whose policies learn theirs only once built (a remote policy asks its server)
+    has a callable ``declarations_of(**factory_kwargs)`` instead, returning a mapping with
+    those two names; the evaluator calls it with the run's factory arguments before any worker
+    starts.
     """
-    probe = getattr(policy, "point_mode_of", None)
-    mode = (probe(**factory_kwargs) if callable(probe)
-            else getattr(policy, "point_mode", DEFAULT_POINT_MODE))
+    probe = getattr(policy, "declarations_of", None)
+    if callable(probe):
+        found = dict(probe(**factory_kwargs))
+    else:
+        found = {name: getattr(policy, name) for name in ("point_mode", "observation_keys")
+                 if hasattr(policy, name)}
+    mode = found.get("point_mode", DEFAULT_POINT_MODE)
     if mode not in POINT_MODES:
         raise PointModeError(f"point_mode {mode!r} of {type(policy).__name__} is not one of "
                              f"{', '.join(POINT_MODES)}")
-    return str(mode)
+    keys = found.get("observation_keys", ())
+    if not isinstance(keys, (set, frozenset, list, tuple)):  # e.g. a class's property
+        keys = ()
+    return Declarations(str(mode), tuple(sorted(PRIVILEGED_KEYS & frozenset(keys))))
+
+
+class PolicyObservation(dict):
+    """The observation a policy is handed: reading a privileged key it did not declare names
+    the fix instead of a bare ``KeyError``."""
+
+    def __missing__(self, key: str) -> Any:
+        if key in PRIVILEGED_KEYS:
+            raise KeyError(f"{key!r} is privileged simulator state: list it in the policy's "
+                           "observation_keys to receive it (the run is then marked privileged)")
+        raise KeyError(key)
+
+
+def policy_view(obs: Mapping[str, Any], keys: frozenset[str]) -> PolicyObservation:
+    """``obs`` without the privileged keys that ``keys`` (the policy's declared observation
+    keys) does not list."""
+    return PolicyObservation((k, v) for k, v in obs.items()
+                             if k not in PRIVILEGED_KEYS or k in keys)
+
+
+def declared_point_mode(policy: Any) -> str:
+    """The ``point_mode`` a built policy declares; ``"sample"`` when it says none."""
+    return declarations(policy).point_mode
+
+
+def declared_privileged(policy: Any) -> tuple[str, ...]:
+    """The privileged keys (:data:`PRIVILEGED_KEYS`) a built policy lists, sorted."""
+    return declarations(policy).privileged
 
 
 class PolicyOutputError(CoManiError, ValueError):

@@ -286,7 +286,7 @@ def build_table(
         notes.append(f"({UNKNOWN_TRAINING_NOTE}): the policy carries no training provenance "
                      "(remote or plug-in), so OOD cells could not be checked for leakage.")
     if episodes is not None and not episodes.empty:
-        notes += differing_settings(episodes) + off_protocol(episodes)
+        notes += differing_settings(episodes) + off_protocol(episodes) + privileged(episodes)
     notes.append("Means weight every task equally; task numbers are paper indices (Table I).")
     return ResultTable(title, suite, columns, rows, switch_column, notes)
 
@@ -324,6 +324,21 @@ def off_protocol(episodes: pd.DataFrame) -> list[str]:
         if changed:
             notes.append(f"{run} was not played under CoMani's protocol ({'; '.join(changed)}): "
                          "its rates are not comparable with protocol runs or the paper's.")
+    return notes
+
+
+def privileged(episodes: pd.DataFrame) -> list[str]:
+    """A note per run whose policy was handed the simulator's truth (an oracle: its rates say
+    nothing of perception, whatever else it learned)."""
+    if "privileged" not in episodes:
+        return []
+    notes = []
+    for run, part in episodes.groupby("run", sort=False):
+        keys = sorted({k for value in part["privileged"].unique() for k in value.split(", ")
+                       if k})
+        if keys:
+            notes.append(f"{run} read privileged simulator state ({', '.join(keys)}): an "
+                         "oracle's rates, not a perception result.")
     return notes
 
 

@@ -12,19 +12,21 @@ CHUNK = 8
 
 
 class HoverPolicy:
-    observation_keys = frozenset()  # proprioception only: nothing is rendered for it
+    # what it perceives (rendered for it at each call); the simulator's object poses would
+    # have to be declared, and its runs would then be marked privileged
+    observation_keys = frozenset({"patient_points", "cam_extrinsics"})
     control = "absolute"
 
     def __init__(self, height: float) -> None:
         self.height = height
-        self.patient = ""
 
     def reset(self, instruction: str, graph: Subtask) -> None:
-        self.patient = graph.patient.value  # e.g. "bowl"
+        pass  # nothing to forget; patient_points are on the patient this graph names
 
     def infer(self, obs: Mapping[str, Any]) -> dict[str, Any]:
-        names = [str(n) for n in obs["object_names"]]
-        above = obs["object_poses"][names.index(self.patient), :3] + [0.0, 0.0, self.height]
+        to_world = np.asarray(obs["cam_extrinsics"])  # camera-to-world
+        seen = np.asarray(obs["patient_points"]) @ to_world[:3, :3].T + to_world[:3, 3]
+        above = seen.mean(axis=0) + np.array([0.0, 0.0, self.height])
         positions = np.linspace(obs["eef_pos"], above, CHUNK + 1)[1:]
         orientation = np.tile(quat_to_rotvec(obs["eef_quat"]), (CHUNK, 1))
         gripper = -np.ones((CHUNK, 1))  # open

@@ -262,18 +262,19 @@ def make_policy(checkpoint: str | None = None, variant: str | None = None,
     return RemotePolicy(url, variant=variant or "comani", timeout_s=timeout_s)
 
 
-def point_mode_of(variant: str | None = None, url: str = DEFAULT_URL, timeout_s: float = 60.0,
-                  **_: Any) -> str:
-    """The served policy's point mode, asked of the server before the run starts (a Point Policy
-    served remotely needs tracked points, and the run's identity must say so)."""
+def declarations_of(variant: str | None = None, url: str = DEFAULT_URL, timeout_s: float = 60.0,
+                    **_: Any) -> dict[str, Any]:
+    """The served policy's point mode and observation keys, asked of the server (one
+    connection) before the run starts: a Point Policy served remotely needs tracked points, a
+    served policy reading privileged state marks its run, and the run's identity says both."""
     remote = RemotePolicy(url, variant=variant or "comani", timeout_s=timeout_s)
     try:
-        return remote.point_mode
+        return {"point_mode": remote.point_mode, "observation_keys": remote.observation_keys}
     finally:
         remote.close()
 
 
-make_policy.point_mode_of = point_mode_of  # type: ignore[attr-defined]
+make_policy.declarations_of = declarations_of  # type: ignore[attr-defined]
 
 
 # ------------------------------------------------------------------------------------------

@@ -162,6 +162,9 @@ def make_half_batched(checkpoint: str | None = None, variant: str | None = None,
     return HalfBatched()
 
 
+make_half_batched.observation_keys = fakes.FakePolicy.observation_keys  # type: ignore[attr-defined]
+
+
 @pytest.mark.parametrize(("options", "message"), [
     ({"envs_per_worker": 0}, "--envs-per-worker must be at least 1"),
     ({"envs_per_worker": 2, "backend": "ray"}, "needs --backend local"),

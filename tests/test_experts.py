@@ -43,7 +43,8 @@ def test_make_policy_rejects_what_it_cannot_use() -> None:
         make_policy(checkpoint="model.pt")
     with pytest.raises(ValueError, match="no variant"):
         make_policy(variant="fast")
-    assert make_policy().observation_keys == frozenset()
+    # it reads the simulator's object poses, and says so (its runs are marked privileged)
+    assert make_policy().observation_keys == frozenset({"object_names", "object_poses"})
 
 
 def test_grip_heading_opens_the_fingers_along_the_axis() -> None:

@@ -99,6 +99,9 @@ def make_fake_policy(checkpoint: str | None = None, variant: str | None = None,
     return fakes.make_policy(checkpoint, variant)
 
 
+make_fake_policy.observation_keys = fakes.FakePolicy.observation_keys  # type: ignore[attr-defined]
+
+
 class Dying:
     """Kills its own process at the first observation of initial state 1."""
 

@@ -442,8 +442,8 @@ def test_one_pass_depth_and_segmentation_match_mujocos_renderer(env):
 class _RecordingPolicy:
     """The scripted expert, asking for entity points and keeping what each call was given."""
 
-    observation_keys = frozenset({"actor_points", "patient_points", "target_points",
-                                  "cam_extrinsics"})
+    perceived = frozenset({"actor_points", "patient_points", "target_points", "cam_extrinsics"})
+    observation_keys = perceived | {"object_poses", "object_names"}  # its expert's
 
     def __init__(self, env):
         from comani.experts import make_policy
@@ -456,7 +456,7 @@ class _RecordingPolicy:
         self.queue = []
 
     def infer(self, obs):
-        self.calls[self.env.step_count] = {k: np.array(obs[k]) for k in self.observation_keys}
+        self.calls[self.env.step_count] = {k: np.array(obs[k]) for k in self.perceived}
         self.statuses.append(dict(self.env.perception.status))
         while len(self.queue) < 10:  # GraphPoint's cadence: always a 10-action chunk
             self.queue.extend(self.expert.infer(obs)["actions"])
@@ -500,7 +500,7 @@ def test_datasets_are_perceived_exactly_as_the_evaluator_perceives(env, point_mo
     assert plain.calls.keys() == policy.calls.keys() and len(policy.calls) >= 10
     states = [recorder.states[t] for t in range(max(recorder.states) + 1)]
     env.set_subtask(task.subtasks[0])
-    dataset = perceive_states(env, states, sorted(policy.observation_keys),
+    dataset = perceive_states(env, states, sorted(policy.perceived),
                               perception_seed=[env.seed, init])
     cheese = [status["cream_cheese"] for status in policy.statuses]
     if point_mode == "sample":

@@ -64,7 +64,8 @@ def test_subtask_graphs_survive_the_wire() -> None:
 
 def test_round_trip_matches_the_local_policy(server: PolicyServer) -> None:
     client = RemotePolicy(f"ws://127.0.0.1:{server.port}")
-    assert client.metadata["name"] == "fake" and client.observation_keys == frozenset()
+    assert client.metadata["name"] == "fake"
+    assert client.observation_keys == fakes.FakePolicy.observation_keys  # declared over the wire
     local, env = fakes.FakePolicy(), fakes.FakeEnv()
     obs = env.reset(TASK, 3)
     for policy in (client, local):
@@ -104,7 +105,7 @@ def test_two_workers_share_a_server_with_a_policy_per_connection(tmp_path: Path)
     with PolicyServer(factory, port=0) as running:
         evaluate("remote", "mod", out_dir=tmp_path / "remote", workers=2,
                  policy_kwargs={"url": f"ws://127.0.0.1:{running.port}"}, **common)
-        # planning asks the server for its point mode (one connection); a worker holds one
+        # planning asks the server for its declarations (one connection); a worker holds one
         # connection, and under load one worker may finish every episode before the other
         # connects, so the evaluation opened two or three
         assert 2 <= len(built) <= 3

@@ -155,6 +155,7 @@ def test_real_sim_failure_replay_exports(tmp_path: Path, monkeypatch: pytest.Mon
              record="failures", out_dir=tmp_path, progress=False)
     (record,) = read_episodes(tmp_path / EPISODES_FILE)
     assert record["result"]["success"] is False
+    assert record["result"].get("error") is None, record["result"]  # it hovers, it does not crash
     assert record["replay"] == f"{REPLAYS_DIR}/mod-00-init0.rrd"
     runner = CliRunner()
     for name in ("failure.mp4", "failure.png"):

@@ -100,7 +100,7 @@ class TeleportExpert:
     """Picks the patient and places it on / right of the target in four teleports, then waits;
     reports progress 1 once it has let go."""
 
-    observation_keys = frozenset()
+    observation_keys = frozenset({"object_names", "object_poses"})  # privileged: it teleports
 
     def __init__(self, progress_always: float | None = None) -> None:
         self.resets: list[str] = []

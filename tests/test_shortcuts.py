@@ -31,7 +31,7 @@ class ExpertRewriter:
     """The scripted expert, one action per call, for another (or the same) subtask; subclasses
     rewrite its actions."""
 
-    observation_keys: frozenset[str] = frozenset()
+    observation_keys: frozenset[str] = ScriptedExpert.observation_keys  # its expert's poses
     control = "absolute"
 
     def __init__(self, action: Action | None = None) -> None:
@@ -158,6 +158,7 @@ def _run(env, policy, task: str, init: int = 0):
     from comani.evaluation import run_episode
 
     result = run_episode(env, policy, parse_task_ref(task, Suite.ACT), init)
+    assert result.error is None, result.error  # a crashing shortcut would be "caught" vacuously
     (record,) = result.subtasks
     return result, record.verdict
 
@@ -199,6 +200,7 @@ def test_a_bottle_set_down_tipped_is_not_placed(act_env) -> None:
         result = run_episode(with_mod, SetDownTilted(), task, 0)
     finally:
         with_mod.close()
+    assert result.error is None, result.error
     (record,) = result.subtasks
     reason = record.verdict.goal.reason
     assert not result.success

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from comani.protocol import PROPRIO_KEYS
+from comani.protocol import STATE_KEYS
 from comani.sim.rotations import matrix_to_rotvec
 from comani.sim.state import TABLE, WorldState
 from comani.tasks import SCENE_OBJECTS, Entity, suite_tasks
@@ -137,10 +137,10 @@ def test_get_and_set_state_replay_exactly(env):
 def test_observation_has_proprio_and_only_what_is_asked(env):
     env.set_observation_keys(())
     obs = env.reset(suite_tasks("mod")[0], 0)
-    assert set(obs) >= PROPRIO_KEYS and "rgb" not in obs
+    assert set(obs) >= STATE_KEYS and "rgb" not in obs
     assert obs["joint_pos"].shape == (7,) and obs["eef_quat"].shape == (4,)
     assert obs["object_poses"].shape == (len(obs["object_names"]), 7)
-    env.set_observation_keys({"rgb", *PROPRIO_KEYS})
+    env.set_observation_keys({"rgb", *STATE_KEYS})
     try:
         obs, info = env.step(hold_action(env))
         assert obs["rgb"].shape == (128, 128, 3)

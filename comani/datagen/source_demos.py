@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from comani.datagen.mimicgen import Segment, reference_entity, segment_frame
-from comani.protocol import PROPRIO_KEYS, validate_output
+from comani.protocol import STATE_KEYS, validate_output
 from comani.sim.state import WorldState
 from comani.tasks import Subtask, Task
 
@@ -82,7 +82,7 @@ def run_expert(env: Any, task: Task, max_steps: int = EXPERT_STEP_BUDGET) -> Exp
     policy = make_policy()
     env.set_subtask(subtask)
     keys = frozenset(getattr(policy, "observation_keys", ()))
-    env.set_observation_keys(keys - PROPRIO_KEYS)
+    env.set_observation_keys(keys - STATE_KEYS)
     policy.reset(subtask.instruction, subtask)
     obs = env.observe(keys)
     states, trajectory, actions = [env.get_state()], [env.world_state()], []

@@ -25,7 +25,7 @@ import numpy as np
 from comani.errors import CoManiValueError
 from comani.evaluation.errors import InfrastructureError
 from comani.evaluation.stepwise import PolicyCall, Stepwise, drive
-from comani.protocol import PROPRIO_KEYS, PolicyOutputError, validate_output
+from comani.protocol import STATE_KEYS, PolicyOutputError, validate_output
 from comani.sim.state import Pose, WorldState
 from comani.tasks import SCENE_OBJECTS, Entity, Subtask, Task
 
@@ -55,7 +55,7 @@ class FakeEnv:
         self.step_count = 0
 
     def set_observation_keys(self, keys: frozenset[str]) -> None:
-        unknown = frozenset(keys) - PROPRIO_KEYS - CAMERA_KEYS
+        unknown = frozenset(keys) - STATE_KEYS - CAMERA_KEYS
         if unknown:  # as the real env does
             raise CoManiValueError(f"unknown observation keys {sorted(unknown)}; available: "
                                    f"{sorted(CAMERA_KEYS)}")
@@ -181,13 +181,14 @@ class FakePolicy:
     step that reaches the patient, so episodes differ in length).
     """
 
-    observation_keys: frozenset[str] = frozenset()
+    #: It heads for the patient's true position: privileged, as its runs are marked.
+    observation_keys: frozenset[str] = frozenset({"object_poses", "object_names"})
 
     def __init__(self, variant: str | None = None) -> None:
         self.variant = variant
         self.patient: Entity | None = None
         if variant == "typo_keys":  # "rgbd" is no observation key
-            self.observation_keys = frozenset({"rgbd"})
+            self.observation_keys = FakePolicy.observation_keys | {"rgbd"}
 
     def reset(self, instruction: str, graph: Subtask) -> None:
         self.patient = graph.patient
@@ -290,6 +291,9 @@ def make_batch_policy(checkpoint: str | None = None, variant: str | None = None,
     return FakeBatchPolicy(hang=variant == "hang")
 
 
+make_batch_policy.observation_keys = FakeBatchPolicy.observation_keys  # type: ignore[attr-defined]
+
+
 def _chaos(obs: Mapping[str, Any]) -> None:
     """Random infrastructure faults (never policy faults: a clean run must give the same
     records). Odds per call, from the JSON file named by :data:`CHAOS_ENV`:
@@ -315,7 +319,24 @@ def make_policy(checkpoint: str | None = None, variant: str | None = None,
     return FakePolicy(variant)
 
 
+make_policy.observation_keys = FakePolicy.observation_keys  # type: ignore[attr-defined]
+
+
 def make_not_a_policy(checkpoint: str | None = None, variant: str | None = None,
                       **kwargs: Any) -> object:
     """A factory that returns something without ``reset``/``infer`` (a user's mistake)."""
     return {"checkpoint": checkpoint}
+
+
+class _PrivilegedPeeker(FakePolicy):
+    observation_keys = FakePolicy.observation_keys | {"knob_angle"}
+
+
+def make_undeclared_privileged_policy(checkpoint: str | None = None,
+                                      variant: str | None = None, **kwargs: Any) -> FakePolicy:
+    """A factory whose policy lists a privileged key the factory does not declare (a user's
+    mistake: the run would be marked with less than its policy was handed)."""
+    return _PrivilegedPeeker(variant)
+
+
+make_undeclared_privileged_policy.observation_keys = FakePolicy.observation_keys  # type: ignore[attr-defined]

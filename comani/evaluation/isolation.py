@@ -205,14 +205,16 @@ def _stop(process: subprocess.Popen[bytes]) -> int | None:
 
 
 def probe_policy(spec: str, *, variant: str | None, suite: str, policy_kwargs: Mapping[str, Any],
-                 default_checkpoint: bool = True) -> tuple[str, str | None]:
-    """(declared ``point_mode``, default checkpoint or None) of ``spec``'s factory, read in a
-    child so that the evaluator never imports the policy's module."""
+                 default_checkpoint: bool = True) -> tuple[str, tuple[str, ...], str | None]:
+    """(declared ``point_mode``, declared privileged keys, default checkpoint or None) of
+    ``spec``'s factory, read in a child so that the evaluator never imports the policy's
+    module."""
     process, answer = _run_child("probe", {"spec": spec, "variant": variant, "suite": suite,
                                            "policy_kwargs": dict(policy_kwargs),
                                            "default_checkpoint": default_checkpoint})
     _stop(process)
-    return str(answer["point_mode"]), answer.get("default_checkpoint")
+    return (str(answer["point_mode"]), tuple(answer.get("privileged", ())),
+            answer.get("default_checkpoint"))
 
 
 class PolicyProcess:
@@ -375,15 +377,16 @@ def _child_main(mode: str, request: Mapping[str, Any]) -> int:
 
 def _child_answer(mode: str, request: Mapping[str, Any]) -> tuple[dict[str, Any], Any]:
     from comani.policy_registry import POLICIES, default_checkpoint, make_policy, resolve
-    from comani.protocol import Policy, declared_point_mode
+    from comani.protocol import Policy, declarations, declared_point_mode
 
     spec, kwargs = str(request["spec"]), dict(request.get("policy_kwargs") or {})
     if mode == "probe":
-        mode_declared = declared_point_mode(resolve(spec, POLICIES, "policy"),
-                                            variant=request.get("variant"), **kwargs)
+        declared = declarations(resolve(spec, POLICIES, "policy"),
+                                variant=request.get("variant"), **kwargs)
         found = (default_checkpoint(spec, request.get("variant"), suite=request["suite"],
                                     **kwargs) if request.get("default_checkpoint") else None)
-        return {"point_mode": mode_declared, "default_checkpoint": found}, None
+        return ({"point_mode": declared.point_mode, "privileged": list(declared.privileged),
+                 "default_checkpoint": found}, None)
     if mode != "serve":
         raise ValueError(f"unknown mode {mode!r}; use serve or probe")
     from comani.importing import load_target

@@ -39,11 +39,13 @@ from comani import __version__
 from comani.checkers import CHECKERS_VERSION
 from comani.episode_records import (
     EPISODES_FILE,
+    LEGACY_PRIVILEGED,
     RUN_FILE,
     VOLATILE_FIELDS,
     is_error_record,
     json_default,
     read_episodes,
+    recorded_privileged,
     write_error,
 )
 from comani.episode_records import ERROR_STATUS as ERROR_STATUS
@@ -158,6 +160,11 @@ class RunConfig:
     #: identity: its plain and stepwise forms (unbatched and ``--envs-per-worker``) must write
     #: the same records.
     env_factory: str | None = identity_field(None, write_default=False)
+    #: The simulator truth the policy is handed (:data:`comani.protocol.PRIVILEGED_KEYS` it
+    #: declares, sorted): an oracle's run, never a perception result. Written only where it
+    #: differs from what the policy read before runs recorded it (:data:`LEGACY_PRIVILEGED`),
+    #: so records of the scripted expert and of every learned policy are unchanged.
+    privileged: tuple[str, ...] = identity_field(())
     #: What an action does (:data:`comani.sim.dynamics.SIM_VERSION`, set by the request);
     #: written only above the legacy version 1, so older records read as version 1.
     sim_version: str = identity_field(LEGACY_SIM_VERSION, write_default=False)
@@ -185,6 +192,10 @@ class RunConfig:
         out["task_code_ids"] = list(self.task_code_ids)
         if self.scenes == LEGACY_SCENE_DIGESTS.get(self.suite):
             out["scenes"] = None  # the shipped set: what a record without the field played
+        if tuple(self.privileged) == LEGACY_PRIVILEGED.get(self.policy, ()):
+            del out["privileged"]  # what a record without the field was handed
+        else:
+            out["privileged"] = list(self.privileged)
         for f in fields(self):  # fields written only where they change what was run
             if not f.metadata.get("write_default", True) and out[f.name] == f.default:
                 del out[f.name]
@@ -197,6 +208,7 @@ def identity_of(config: Mapping[str, Any]) -> dict[str, Any]:
            if f.metadata.get("identity")}
     out["checkpoint"] = config.get("checkpoint_sha256") or config.get("checkpoint")
     out["scenes"] = recorded_scenes(config)
+    out["privileged"] = list(recorded_privileged(config))
     return out
 
 

@@ -26,7 +26,7 @@ from comani.evaluation.worker import (
     WorkerConfig,
 )
 from comani.importing import target_name
-from comani.protocol import declared_point_mode
+from comani.protocol import declarations
 from comani.sim.dynamics import SIM_VERSION
 from comani.sim.perception_spec import parse_perception
 from comani.sim.scene_sets import SceneFileError, load_scene_set
@@ -156,16 +156,17 @@ class EvaluationRequest:
         checkpoint = self.checkpoint
         if self.isolated:  # its module is imported by a child only, never by the evaluator
             try:
-                point_mode, found = probe_policy(self.policy, variant=self.variant,
-                                                 suite=suite.value,
-                                                 policy_kwargs=self.policy_kwargs,
-                                                 default_checkpoint=checkpoint is None)
+                point_mode, privileged, found = probe_policy(
+                    self.policy, variant=self.variant, suite=suite.value,
+                    policy_kwargs=self.policy_kwargs, default_checkpoint=checkpoint is None)
             except IsolationError as exc:
                 raise EvaluationError(f"could not read policy {self.policy!r}: {exc}") from None
         else:
             # unknown names fail here, listing the valid; the factory declares the point mode
-            point_mode = declared_point_mode(resolve(self.policy, POLICIES, "policy"),
-                                             variant=self.variant, **self.policy_kwargs)
+            # and any privileged keys
+            declared = declarations(resolve(self.policy, POLICIES, "policy"),
+                                    variant=self.variant, **self.policy_kwargs)
+            point_mode, privileged = declared.point_mode, declared.privileged
             found = None
             if checkpoint is None:
                 found = default_checkpoint(self.policy, self.variant, suite=suite.value,
@@ -188,7 +189,7 @@ class EvaluationRequest:
             checkpoint_sha256=sha, variant=self.variant, record=self.record,
             max_steps=self.max_steps, image_size=self.image_size,
             policy_kwargs=dict(self.policy_kwargs), perception=self.perception_name,
-            point_mode=point_mode, device=self.device, scenes=scenes,
+            point_mode=point_mode, privileged=privileged, device=self.device, scenes=scenes,
             env_factory=injected(self.env_factory),
             sim_version=SIM_VERSION)
         return config, chosen, checkpoint
@@ -206,7 +207,7 @@ class EvaluationRequest:
             episode_fn=self.episode_fn or (DEFAULT_EPISODE_FN if self.envs_per_worker == 1
                                            else DEFAULT_STEPWISE_EPISODE_FN),
             policy_timeout_s=self.policy_timeout, perception=config.perception,
-            point_mode=config.point_mode, isolated=self.isolated,
+            point_mode=config.point_mode, privileged=config.privileged, isolated=self.isolated,
             envs_per_worker=self.envs_per_worker)
 
 

@@ -38,7 +38,14 @@ from comani.errors import CoManiValueError
 from comani.evaluation.errors import InfrastructureError
 from comani.evaluation.stepwise import PolicyCall, Stepwise, drive
 from comani.experts.motion import release_and_lift
-from comani.protocol import PROPRIO_KEYS, Policy, PolicyOutputError, validate_output
+from comani.protocol import (
+    PROPRIO_KEYS,
+    STATE_KEYS,
+    Policy,
+    PolicyOutputError,
+    policy_view,
+    validate_output,
+)
 from comani.sim.state import WorldState
 from comani.tasks.registry import Task
 
@@ -252,7 +259,8 @@ def _run_subtask(episode: _Episode, index: int, last: bool, switch: Switch, end_
                            **episode.env.observe(episode.policy_keys & TRACKED_POINT_KEYS)}
             episode.recorder.log_step(episode.steps, episode.obs, episode.trajectory[-1], None)
         try:
-            actions, progress = validate_output((yield PolicyCall("infer", (episode.obs,))))
+            view = policy_view(episode.obs, episode.policy_keys)  # privileged only if declared
+            actions, progress = validate_output((yield PolicyCall("infer", (view,))))
         except PolicyOutputError as exc:
             return "error", f"invalid policy output at step {episode.steps}: {exc}"
         except InfrastructureError:  # a lost server or a timeout says nothing of the policy
@@ -325,7 +333,7 @@ def play_episode(env: Any, policy: Policy, task: Task, init_index: int, *,
     # proprioception, and render what the policy reads when it is asked (once per chunk) --
     # unless a recorder logs every frame. Entity points are perceived at the calls only, with
     # or without a recorder: their tracks depend on the cadence, which datasets share.
-    env.set_observation_keys(keys - TRACKED_POINT_KEYS if recorder is not None else PROPRIO_KEYS)
+    env.set_observation_keys(keys - TRACKED_POINT_KEYS if recorder is not None else STATE_KEYS)
     if perception is not None or point_mode is not None:
         from comani.sim.perception import perception_from_spec
         from comani.sim.perception_spec import parse_perception

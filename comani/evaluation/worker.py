@@ -25,7 +25,7 @@ from comani.evaluation.records import ERROR_STATUS, REPLAYS_DIR, DiskFullError, 
 from comani.evaluation.seeding import seed_everything
 from comani.evaluation.stepwise import Stepwise, is_stepwise, plain, relay
 from comani.importing import load_target
-from comani.protocol import PROPRIO_KEYS, Policy, declared_point_mode
+from comani.protocol import STATE_KEYS, Policy, declarations
 from comani.tasks import CodeId, Suite, Task, get_task
 
 DEFAULT_ENV_FACTORY = "comani.sim:make_env"
@@ -88,6 +88,9 @@ class WorkerConfig:
     #: The policy's ``point_mode`` (its factory's declaration, in the run's identity); only
     #: "track" is passed to the episode function, so fakes without the argument keep working.
     point_mode: str = "sample"
+    #: The privileged keys the policy's factory declared (in the run's identity); the built
+    #: policy must declare the same, or the run's mark would not say what it was handed.
+    privileged: tuple[str, ...] = ()
     #: Build and run the policy in a process of its own (``--isolate``, decided by the request):
     #: it then cannot reach the simulator, the checkers or the records (isolation.py).
     isolated: bool = False
@@ -126,11 +129,16 @@ def build_policy(config: WorkerConfig) -> Any:
         raise EvaluationError(
             f"policy {config.policy!r} built a {type(policy).__name__}, which is not a "
             "policy: it needs observation_keys, reset(instruction, graph) and infer(obs)")
-    built_mode = declared_point_mode(policy)
-    if built_mode != config.point_mode:
-        raise EvaluationError(f"policy {config.policy!r} declares point_mode {built_mode!r} "
+    built = declarations(policy)
+    if built.point_mode != config.point_mode:
+        raise EvaluationError(f"policy {config.policy!r} declares point_mode {built.point_mode!r} "
                               f"but its factory {config.point_mode!r}; declare the same "
                               "on both (comani.protocol)")
+    if built.privileged != tuple(config.privileged):
+        raise EvaluationError(
+            f"policy {config.policy!r} lists privileged observation keys "
+            f"{list(built.privileged)} but its factory {list(config.privileged)}; give the "
+            "factory the same observation_keys attribute (comani.protocol)")
     return policy
 
 
@@ -205,7 +213,7 @@ class EpisodeWorker:
             raise EvaluationError(f"could not build the {config.suite} environment: "
                                   f"{type(exc).__name__}: {exc}") from None
         try:  # a misspelt key would otherwise be silently absent from every observation
-            self._env.set_observation_keys(keys | PROPRIO_KEYS)
+            self._env.set_observation_keys(keys | STATE_KEYS)
         except ValueError as exc:
             raise EvaluationError(f"policy {config.policy!r} asks for observations the env "
                                   f"cannot give: {exc}") from None

@@ -23,4 +23,7 @@ def make_policy(checkpoint: str | None = None, variant: str | None = None,
     return ScriptedExpert(**kwargs)
 
 
+make_policy.observation_keys = ScriptedExpert.observation_keys  # type: ignore[attr-defined]
+
+
 __all__ = ["ENTITY_BOXES", "ScriptedExpert", "Segment", "make_policy"]

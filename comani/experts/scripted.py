@@ -1,8 +1,9 @@
 """Scripted experts: privileged-state policies for every CoMani atomic subtask.
 
-They read only what any policy may read (``object_poses``, ``eef_pos``/``eef_quat``,
-``knob_angle``; never ``env.geometry``) plus per-entity collision boxes measured once from the
-simulator (:data:`ENTITY_BOXES`; ``tests/test_experts.py`` checks them against the model).
+They read what the protocol hands a policy that declares privileged state (``object_poses``
+and ``object_names``, besides ``eef_pos``/``eef_quat``; never ``env.geometry``; their runs are
+marked privileged) plus per-entity collision boxes measured once from the simulator
+(:data:`ENTITY_BOXES`; ``tests/test_experts.py`` checks them against the model).
 This module is the segment machine and the plans; the grasp tables and object geometry are
 in :mod:`comani.experts.grasps`, sweep path planning in :mod:`comani.experts.sweep_paths`.
 
@@ -203,7 +204,8 @@ def _steps(distance: float, per_step: float) -> int:
 class ScriptedExpert:
     """A :class:`comani.protocol.Policy` that solves one subtask from privileged state."""
 
-    observation_keys: frozenset[str] = frozenset()
+    #: The simulator's object poses (privileged: its runs are marked so, an oracle's).
+    observation_keys: frozenset[str] = frozenset({"object_poses", "object_names"})
     control = "absolute"
 
     def __init__(self, chunk_size: int = CHUNK_SIZE) -> None:

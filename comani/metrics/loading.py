@@ -24,6 +24,7 @@ from comani.episode_records import (
     RecordError,
     is_error_record,
     read_record_lines,
+    recorded_privileged,
 )
 from comani.errors import CoManiFileNotFoundError, CoManiValueError
 from comani.metrics.failures import classify_failure
@@ -120,6 +121,9 @@ def parse_record(raw: Any, where: str) -> dict[str, Any]:
         "sim_version": str((record.config or {}).get("sim_version", LEGACY_SIM_VERSION)),
         # which initial states trial k started from (a paired test needs the same ones)
         "scenes": recorded_scenes({**(record.config or {}), "suite": task.suite.value}),
+        # the simulator truth the policy was handed ("" when none: it had to perceive)
+        "privileged": ", ".join(recorded_privileged({**(record.config or {}),
+                                                      "policy": str(record.policy)})),
         "training_data": str(record.training_data or "unrecorded"),
         "switches": classify_switches(result),
         # why it failed (comani.metrics.failures): None for an ACSR success

@@ -27,7 +27,7 @@ import mujoco
 import numpy as np
 
 from comani.errors import CoManiValueError
-from comani.protocol import ACTION_DIM, PROPRIO_KEYS
+from comani.protocol import ACTION_DIM, STATE_KEYS
 from comani.sim.camera import Cameras
 from comani.sim.controller import OperationalSpaceController
 from comani.sim.model_index import (
@@ -174,7 +174,7 @@ class CoManiEnv:
     # ------------------------------------------------------------------ episode control
     def set_observation_keys(self, keys: Iterable[str]) -> None:
         """Which non-proprioceptive keys every observation carries (the policy's list)."""
-        keys = frozenset(keys) - PROPRIO_KEYS
+        keys = frozenset(keys) - STATE_KEYS
         unknown = keys - CAMERA_KEYS
         if unknown:
             raise CoManiValueError(
@@ -378,7 +378,7 @@ class CoManiEnv:
         current state's WorldState when the caller has it already)."""
         world = world or self.world_state()
         obs = self.proprio(world)
-        keys = frozenset(keys) - PROPRIO_KEYS
+        keys = frozenset(keys) - STATE_KEYS
         if keys:
             obs.update(self.perception.observe(self.cameras, world, self.geometry, self.subtask,
                                                keys))

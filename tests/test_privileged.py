@@ -1,0 +1,131 @@
+"""The simulator's truth (object poses, the knob's angle) is handed only to a policy that
+declares it, and a run whose policy does is marked privileged in its identity, its records and
+its tables: a learned policy cannot read where the objects are and be reported as perceiving
+them. Records of the scripted expert (which reads it) and of every learned policy (which does
+not) stay byte-identical to those written before runs recorded it."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from comani.evaluation import fakes
+from comani.evaluation.records import RUN_FILE, RunConfig, RunConflictError, identity_of
+from comani.evaluation.runner import evaluate
+from comani.evaluation.worker import EvaluationError, WorkerConfig, build_policy
+from comani.metrics import load_run
+from comani.protocol import PRIVILEGED_KEYS, PROPRIO_KEYS, declared_privileged, policy_view
+from comani.tables import privileged
+
+FAKE_POLICY = "comani.evaluation.fakes:make_policy"
+
+
+def run_fake(out: Path, policy: str = FAKE_POLICY, **options: Any):
+    return evaluate(policy, "mod", tasks="0-1", trials=1, out_dir=out, progress=False,
+                    env_factory=fakes.make_env, episode_fn=fakes.run_episode, **options)
+
+
+class _Peeker:
+    """Declares no privileged key, and tries to read the object poses anyway."""
+
+    observation_keys: frozenset[str] = frozenset()
+
+    def __init__(self) -> None:
+        self.seen: list[set[str]] = []
+        self.refusals: list[str] = []
+
+    def reset(self, instruction: str, graph: Any) -> None:
+        pass
+
+    def infer(self, obs: Any) -> dict[str, Any]:
+        self.seen.append(set(obs))
+        try:
+            obs["object_poses"]
+        except KeyError as exc:
+            self.refusals.append(str(exc))
+        return {"actions": np.concatenate([obs["eef_pos"], np.zeros(3), [-1.0]])[None]}
+
+
+def test_the_view_keeps_only_declared_privileged_keys() -> None:
+    obs = {key: np.zeros(1) for key in PROPRIO_KEYS | PRIVILEGED_KEYS | {"rgb"}}
+    view = policy_view(obs, frozenset({"rgb", "object_poses"}))
+    assert set(view) == PROPRIO_KEYS | {"rgb", "object_poses"}
+    with pytest.raises(KeyError, match="list it in the policy's observation_keys"):
+        view["knob_angle"]
+    with pytest.raises(KeyError) as plain:  # an unknown key stays a plain KeyError
+        view["no_such_key"]
+    assert "privileged" not in str(plain.value)
+
+
+@pytest.mark.sim
+def test_an_undeclared_policy_is_not_handed_the_simulators_truth() -> None:
+    """Through the evaluator's own rollout on the simulator: every call lacks the privileged
+    keys, and reading one names the fix."""
+    from comani.evaluation.rollout import run_episode
+    from comani.sim.testing import shared_env
+    from comani.tasks import suite_tasks
+
+    policy = _Peeker()
+    run_episode(shared_env("mod"), policy, suite_tasks("mod")[0], 0, max_steps=30)
+    assert policy.seen and all(not seen & PRIVILEGED_KEYS for seen in policy.seen)
+    assert all(seen >= PROPRIO_KEYS for seen in policy.seen)
+    assert len(policy.refusals) == len(policy.seen)
+    assert "observation_keys" in policy.refusals[0]
+
+
+def test_a_declared_policy_is_handed_it_and_its_run_is_marked(tmp_path: Path) -> None:
+    run_fake(tmp_path / "run")
+    stored = json.loads((tmp_path / "run" / RUN_FILE).read_text())
+    assert stored["privileged"] == ["object_names", "object_poses"]
+    episodes = load_run(tmp_path / "run")
+    (note,) = privileged(episodes)
+    assert "read privileged simulator state (object_names, object_poses)" in note
+
+
+def test_the_run_of_a_policy_that_reads_nothing_privileged_is_unmarked(tmp_path: Path) -> None:
+    """A learned policy's config leaves the field out (as before it existed) and its table
+    carries no note."""
+    config = RunConfig(policy="graphpoint", suite="mod")
+    assert "privileged" not in config.to_dict()
+    assert identity_of(config.to_dict())["privileged"] == []
+    assert declared_privileged(_Peeker) == ()
+
+
+def test_the_scripted_experts_records_are_unchanged_and_read_as_privileged() -> None:
+    """The expert declares what it always read; its configs leave the field out, and a record
+    without it (every committed scripted run) reads as privileged, so a table marks it."""
+    from comani.experts import make_policy
+
+    keys = declared_privileged(make_policy)
+    assert keys == ("object_names", "object_poses")
+    config = RunConfig(policy="scripted", suite="mod", privileged=keys)
+    assert "privileged" not in config.to_dict()
+    committed = Path(__file__).resolve().parents[1] / "results" / "runs" / "scripted-mod"
+    stored = json.loads((committed / RUN_FILE).read_text())
+    assert identity_of(stored)["privileged"] == list(keys) == config.identity()["privileged"]
+    assert privileged(load_run(committed))
+
+
+def test_a_resume_with_another_privileged_declaration_is_refused(tmp_path: Path) -> None:
+    """A run whose policy was handed the poses cannot grow with episodes of one that was not."""
+    run_fake(tmp_path / "run")
+    path = tmp_path / "run" / RUN_FILE
+    stored = json.loads(path.read_text())
+    del stored["privileged"]  # as a policy declaring none would have written it
+    path.write_text(json.dumps(stored))
+    with pytest.raises(RunConflictError, match="privileged"):
+        run_fake(tmp_path / "run")
+
+
+def test_a_factory_that_hides_a_privileged_key_is_refused(tmp_path: Path) -> None:
+    """The run's mark comes from the factory's declaration: a policy listing more than its
+    factory says is refused before it plays, naming the fix."""
+    spec = "comani.evaluation.fakes:make_undeclared_privileged_policy"
+    config = WorkerConfig(policy=spec, suite="mod", out_dir=str(tmp_path),
+                          privileged=("object_names", "object_poses"))
+    with pytest.raises(EvaluationError, match="same observation_keys attribute"):
+        build_policy(config)
