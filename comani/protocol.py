@@ -194,9 +194,10 @@ class PolicyObservation(dict):
 
 def policy_view(obs: Mapping[str, Any], keys: frozenset[str]) -> PolicyObservation:
     """``obs`` without the privileged keys that ``keys`` (the policy's declared observation
-    keys) does not list."""
-    return PolicyObservation((k, v) for k, v in obs.items()
-                             if k not in PRIVILEGED_KEYS or k in keys)
+    keys) does not list, its arrays copied: some share memory with the states the checkers
+    judge (the TCP pose), so a policy writing into them in place would rewrite the record."""
+    return PolicyObservation((k, np.array(v) if isinstance(v, np.ndarray) else v)
+                             for k, v in obs.items() if k not in PRIVILEGED_KEYS or k in keys)
 
 
 def declared_point_mode(policy: Any) -> str:

@@ -2,7 +2,8 @@
 declares it, and a run whose policy does is marked privileged in its identity, its records and
 its tables: a learned policy cannot read where the objects are and be reported as perceiving
 them. Records of the scripted expert (which reads it) and of every learned policy (which does
-not) stay byte-identical to those written before runs recorded it."""
+not) stay byte-identical to those written before runs recorded it. And what a policy is handed
+is its own: writing into it in place cannot reach the states the checkers judge."""
 
 from __future__ import annotations
 
@@ -59,6 +60,52 @@ def test_the_view_keeps_only_declared_privileged_keys() -> None:
     with pytest.raises(KeyError) as plain:  # an unknown key stays a plain KeyError
         view["no_such_key"]
     assert "privileged" not in str(plain.value)
+
+
+class _Scribbler(_Peeker):
+    """Writes into every array it is handed, in place (the TCP pose shares memory with the
+    state the checkers judge)."""
+
+    def infer(self, obs: Any) -> dict[str, Any]:
+        out = super().infer(obs)
+        for value in obs.values():
+            if isinstance(value, np.ndarray) and value.dtype.kind == "f":
+                value[...] = 1e3
+        return out
+
+
+def test_what_a_policy_writes_into_its_observation_stays_its_own() -> None:
+    obs = {"eef_pos": np.zeros(3), "rgb": np.zeros((2, 2, 3))}
+    view = policy_view(obs, frozenset({"rgb"}))
+    view["eef_pos"][:] = 1.0
+    view["rgb"][:] = 1.0
+    assert not obs["eef_pos"].any() and not obs["rgb"].any()
+
+
+@pytest.mark.sim
+def test_a_policy_cannot_rewrite_the_judged_states_through_its_observation() -> None:
+    """With a recorder (whose observations are the steps' own, sharing the judged TCP pose):
+    the trajectory the checkers judged is the simulator's, whatever the policy writes."""
+    from comani.evaluation.rollout import run_episode
+    from comani.sim.testing import shared_env
+    from comani.tasks import suite_tasks
+
+    class Frames:  # keeps the states it is shown: the trajectory's own objects
+        def __init__(self) -> None:
+            self.worlds: list[Any] = []
+
+        def log_step(self, step: int, obs: Any, world: Any, policy_out: Any) -> None:
+            self.worlds.append(world)
+
+        def close(self) -> None:
+            pass
+
+    env, frames = shared_env("mod"), Frames()
+    result = run_episode(env, _Scribbler(), suite_tasks("mod")[0], 0, max_steps=20,
+                         recorder=frames)
+    assert result.error is None, result.error
+    assert len(frames.worlds) == 21
+    assert all(np.all(np.abs(world.eef.pos) < 2.0) for world in frames.worlds)
 
 
 @pytest.mark.sim
