@@ -180,11 +180,9 @@ class RunConfig:
         return self.checkpoint_sha256 or self.checkpoint
 
     def identity(self) -> dict[str, Any]:
-        out = {f.name: _plain(getattr(self, f.name)) for f in fields(self)
-               if f.metadata.get("identity")}
-        out["checkpoint"] = self.checkpoint_id
-        out["scenes"] = recorded_scenes({"suite": self.suite, "scenes": self.scenes})
-        return out
+        """What :func:`identity_of` reads back from this config's run.json (one resolution
+        of the fields written only where they differ from older records)."""
+        return identity_of(self.to_dict())
 
     def to_dict(self) -> dict[str, Any]:
         out = asdict(self)
