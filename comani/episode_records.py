@@ -71,12 +71,21 @@ VOLATILE_FIELDS = frozenset({"wall_time", ISOLATED_KEY})
 LEGACY_PRIVILEGED: dict[str, tuple[str, ...]] = {"scripted": ("object_names", "object_poses")}
 
 
-def recorded_privileged(config: Mapping[str, Any]) -> tuple[str, ...]:
+def recorded_privileged(config: Mapping[str, Any], where: str = "config") -> tuple[str, ...]:
     """The privileged keys a run.json or a record's ``config`` says its policy was handed
-    (sorted); for configs written before runs recorded it, :data:`LEGACY_PRIVILEGED`."""
-    if "privileged" in config:
-        return tuple(sorted(str(k) for k in config["privileged"]))
-    return LEGACY_PRIVILEGED.get(str(config.get("policy")), ())
+    (sorted); for configs written before runs recorded it, :data:`LEGACY_PRIVILEGED`. Anything
+    but a list of those keys is a :class:`RecordError` naming ``where``."""
+    from comani.protocol import PRIVILEGED_KEYS
+
+    if "privileged" not in config:
+        return LEGACY_PRIVILEGED.get(str(config.get("policy")), ())
+    stored = config["privileged"]
+    if not isinstance(stored, (list, tuple)) or not set(stored) <= PRIVILEGED_KEYS:
+        raise RecordError(f"{where}: config.privileged must list some of "
+                          f"{sorted(PRIVILEGED_KEYS)}, got {stored!r:.80}: the record was "
+                          "edited; restore it, or delete its line and resume the run to play "
+                          "the episode again")
+    return tuple(sorted(stored))
 
 
 class RecordError(CoManiError, ValueError):

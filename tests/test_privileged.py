@@ -14,8 +14,15 @@ from typing import Any
 import numpy as np
 import pytest
 
+from comani.episode_records import RecordError
 from comani.evaluation import fakes
-from comani.evaluation.records import RUN_FILE, RunConfig, RunConflictError, identity_of
+from comani.evaluation.records import (
+    EPISODES_FILE,
+    RUN_FILE,
+    RunConfig,
+    RunConflictError,
+    identity_of,
+)
 from comani.evaluation.runner import evaluate
 from comani.evaluation.worker import EvaluationError, WorkerConfig, build_policy
 from comani.metrics import load_run
@@ -176,3 +183,17 @@ def test_a_factory_that_hides_a_privileged_key_is_refused(tmp_path: Path) -> Non
                           privileged=("object_names", "object_poses"))
     with pytest.raises(EvaluationError, match="same observation_keys attribute"):
         build_policy(config)
+
+
+@pytest.mark.parametrize("edited", ["object_poses", ["object_poses", 3], ["gripper_state"]])
+def test_an_edited_privileged_field_is_one_line_naming_the_record(tmp_path: Path,
+                                                                  edited: Any) -> None:
+    """Not a table of its characters: a record whose field is no list of privileged keys."""
+    run_fake(tmp_path / "run")
+    path = tmp_path / "run" / EPISODES_FILE
+    lines = path.read_text().splitlines()
+    first = json.loads(lines[0])
+    first["config"]["privileged"] = edited
+    path.write_text("\n".join([json.dumps(first), *lines[1:]]) + "\n")
+    with pytest.raises(RecordError, match=r"episodes.jsonl:1: config.privileged must list"):
+        load_run(tmp_path / "run")

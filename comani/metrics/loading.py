@@ -123,7 +123,7 @@ def parse_record(raw: Any, where: str) -> dict[str, Any]:
         "scenes": recorded_scenes({**(record.config or {}), "suite": task.suite.value}),
         # the simulator truth the policy was handed ("" when none: it had to perceive)
         "privileged": ", ".join(recorded_privileged({**(record.config or {}),
-                                                      "policy": str(record.policy)})),
+                                                      "policy": str(record.policy)}, where)),
         "training_data": str(record.training_data or "unrecorded"),
         "switches": classify_switches(result),
         # why it failed (comani.metrics.failures): None for an ACSR success
