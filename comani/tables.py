@@ -29,6 +29,9 @@ PARTIAL_MARK = "*"
 PAPER_MARK = "(paper)"
 #: Label of a paper row whose switching mode the paper does not state.
 UNSTATED_SWITCH = "ES/SS?"
+#: What the note of a run whose policy read privileged state says (:func:`privileged`); LaTeX
+#: prints it under the table, as the leakage footnote, since it changes what the row means.
+PRIVILEGED_PHRASE = "read privileged simulator state"
 
 #: Default metric per suite, as the paper reports them.
 DEFAULT_METRIC = {Suite.MOD: "sr", Suite.ACT: "acsr", Suite.SEQ: "sr_2_ordered_prefix"}
@@ -337,8 +340,8 @@ def privileged(episodes: pd.DataFrame) -> list[str]:
         keys = sorted({k for value in part["privileged"].unique() for k in value.split(", ")
                        if k})
         if keys:
-            notes.append(f"{run} read privileged simulator state ({', '.join(keys)}): an "
-                         "oracle's rates, not a perception result.")
+            notes.append(f"{run} {PRIVILEGED_PHRASE} ({', '.join(keys)}): an oracle's "
+                         "rates, not a perception result.")
     return notes
 
 
@@ -462,6 +465,7 @@ def to_latex(table: ResultTable) -> str:
     if LEAKAGE_FOOTNOTE in table.notes:  # printed, not only a comment: the cells depend on it
         footnote = latex_escape(LEAKAGE_FOOTNOTE.removeprefix(LEAKAGE_MARK).strip())
         lines.append(rf"\par $^{{\dagger}}$ {footnote}")
+    lines += [rf"\par {latex_escape(note)}" for note in table.notes if PRIVILEGED_PHRASE in note]
     return "\n".join(lines) + "\n"
 
 

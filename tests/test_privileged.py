@@ -27,7 +27,8 @@ from comani.evaluation.runner import evaluate
 from comani.evaluation.worker import EvaluationError, WorkerConfig, build_policy
 from comani.metrics import load_run
 from comani.protocol import PRIVILEGED_KEYS, PROPRIO_KEYS, declared_privileged, policy_view
-from comani.tables import privileged
+from comani.tables import build_table, privileged, to_latex
+from comani.tasks import Suite
 
 FAKE_POLICY = "comani.evaluation.fakes:make_policy"
 
@@ -138,6 +139,8 @@ def test_a_declared_policy_is_handed_it_and_its_run_is_marked(tmp_path: Path) ->
     episodes = load_run(tmp_path / "run")
     (note,) = privileged(episodes)
     assert "read privileged simulator state (object_names, object_poses)" in note
+    latex = to_latex(build_table(episodes, Suite.MOD))  # printed under the table, not a comment
+    assert any(line.startswith(r"\par ") and "privileged" in line for line in latex.splitlines())
 
 
 def test_the_run_of_a_policy_that_reads_nothing_privileged_is_unmarked(tmp_path: Path) -> None:
