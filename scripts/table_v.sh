@@ -50,7 +50,7 @@ evaluate)
 table)
     runs=()
     for v in $VARIANTS; do runs+=("results/runs/table-v-$v-${STEPS}-mod"); done
-    $COMANI table "${runs[@]}" --reference paper --compare
+    $COMANI table "${runs[@]}" --reference paper-ablation --compare
     ;;
 *)
     echo "usage: bash scripts/table_v.sh train | evaluate | table" >&2
