@@ -39,7 +39,7 @@ evaluator renders and perceives only what someone reads. The robot's own state
 and a run whose policy does is marked privileged in its identity, its records and every table
 (an oracle such as the scripted expert, never a perception result); an undeclared one is absent,
 and reading it raises a ``KeyError`` that names the fix. A registered factory that lists
-privileged keys declares the same ``observation_keys`` attribute (or an
+privileged keys declares the same ``observation_keys`` attribute (or a
 ``declarations_of``, see :func:`declarations`), so that the run knows before a worker builds
 the policy.
 
