@@ -27,6 +27,7 @@ from typing import IO, TYPE_CHECKING, Any
 
 from comani import __version__
 from comani.errors import CoManiError
+from comani.protocol import PRIVILEGED_KEYS
 
 if TYPE_CHECKING:
     from comani.tasks import Task
@@ -75,8 +76,6 @@ def recorded_privileged(config: Mapping[str, Any], where: str = "config") -> tup
     """The privileged keys a run.json or a record's ``config`` says its policy was handed
     (sorted); for configs written before runs recorded it, :data:`LEGACY_PRIVILEGED`. Anything
     but a list of those keys is a :class:`RecordError` naming ``where``."""
-    from comani.protocol import PRIVILEGED_KEYS
-
     if "privileged" not in config:
         return LEGACY_PRIVILEGED.get(str(config.get("policy")), ())
     stored = config["privileged"]

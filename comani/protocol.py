@@ -205,11 +205,6 @@ def declared_point_mode(policy: Any) -> str:
     return declarations(policy).point_mode
 
 
-def declared_privileged(policy: Any) -> tuple[str, ...]:
-    """The privileged keys (:data:`PRIVILEGED_KEYS`) a built policy lists, sorted."""
-    return declarations(policy).privileged
-
-
 class PolicyOutputError(CoManiError, ValueError):
     """A policy returned something the evaluator cannot execute (NaN, wrong shape, ...)."""
 

@@ -337,11 +337,10 @@ def privileged(episodes: pd.DataFrame) -> list[str]:
         return []
     notes = []
     for run, part in episodes.groupby("run", sort=False):
-        keys = sorted({k for value in part["privileged"].unique() for k in value.split(", ")
-                       if k})
-        if keys:
-            notes.append(f"{run} {PRIVILEGED_PHRASE} ({', '.join(keys)}): an oracle's "
-                         "rates, not a perception result.")
+        handed = "; ".join(value for value in part["privileged"].unique() if value)
+        if handed:
+            notes.append(f"{run} {PRIVILEGED_PHRASE} ({handed}): an oracle's rates, not a "
+                         "perception result.")
     return notes
 
 

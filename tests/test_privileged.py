@@ -26,7 +26,7 @@ from comani.evaluation.records import (
 from comani.evaluation.runner import evaluate
 from comani.evaluation.worker import EvaluationError, WorkerConfig, build_policy
 from comani.metrics import load_run
-from comani.protocol import PRIVILEGED_KEYS, PROPRIO_KEYS, declared_privileged, policy_view
+from comani.protocol import PRIVILEGED_KEYS, PROPRIO_KEYS, declarations, policy_view
 from comani.tables import build_table, privileged, to_latex
 from comani.tasks import Suite
 
@@ -149,7 +149,7 @@ def test_the_run_of_a_policy_that_reads_nothing_privileged_is_unmarked(tmp_path:
     config = RunConfig(policy="graphpoint", suite="mod")
     assert "privileged" not in config.to_dict()
     assert identity_of(config.to_dict())["privileged"] == []
-    assert declared_privileged(_Peeker) == ()
+    assert declarations(_Peeker).privileged == ()
 
 
 def test_the_scripted_experts_records_are_unchanged_and_read_as_privileged() -> None:
@@ -157,7 +157,7 @@ def test_the_scripted_experts_records_are_unchanged_and_read_as_privileged() -> 
     without it (every committed scripted run) reads as privileged, so a table marks it."""
     from comani.experts import make_policy
 
-    keys = declared_privileged(make_policy)
+    keys = declarations(make_policy).privileged
     assert keys == ("object_names", "object_poses")
     config = RunConfig(policy="scripted", suite="mod", privileged=keys)
     assert "privileged" not in config.to_dict()

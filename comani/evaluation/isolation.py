@@ -29,7 +29,10 @@ import threading
 import time
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from comani.protocol import Declarations
 
 ISOLATE_MODES = ("auto", "yes", "no")
 #: CoMani's own top-level packages: policies built from code in them stay in-process (``auto``).
@@ -205,16 +208,17 @@ def _stop(process: subprocess.Popen[bytes]) -> int | None:
 
 
 def probe_policy(spec: str, *, variant: str | None, suite: str, policy_kwargs: Mapping[str, Any],
-                 default_checkpoint: bool = True) -> tuple[str, tuple[str, ...], str | None]:
-    """(declared ``point_mode``, declared privileged keys, default checkpoint or None) of
-    ``spec``'s factory, read in a child so that the evaluator never imports the policy's
-    module."""
+                 default_checkpoint: bool = True) -> tuple[Declarations, str | None]:
+    """(what ``spec``'s factory declares, its default checkpoint or None), read in a child so
+    that the evaluator never imports the policy's module."""
     process, answer = _run_child("probe", {"spec": spec, "variant": variant, "suite": suite,
                                            "policy_kwargs": dict(policy_kwargs),
                                            "default_checkpoint": default_checkpoint})
     _stop(process)
-    return (str(answer["point_mode"]), tuple(answer.get("privileged", ())),
-            answer.get("default_checkpoint"))
+    from comani.protocol import Declarations
+
+    declared = Declarations(str(answer["point_mode"]), tuple(answer["privileged"]))
+    return declared, answer.get("default_checkpoint")
 
 
 class PolicyProcess:

@@ -29,7 +29,7 @@ import json
 import os
 import sys
 from collections import Counter
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from contextlib import AbstractContextManager
 from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
@@ -39,7 +39,6 @@ from comani import __version__
 from comani.checkers import CHECKERS_VERSION
 from comani.episode_records import (
     EPISODES_FILE,
-    LEGACY_PRIVILEGED,
     RUN_FILE,
     VOLATILE_FIELDS,
     is_error_record,
@@ -68,7 +67,7 @@ from comani.run_dir import (
 from comani.run_dir import run_lock as shared_run_lock
 from comani.sim.dynamics import LEGACY_SIM_VERSION
 from comani.sim.perception_spec import DEFAULT_SPEC, LEGACY_SPEC
-from comani.sim.scene_sets import LEGACY_SCENE_DIGESTS, recorded_scenes
+from comani.sim.scene_sets import recorded_scenes
 
 REPLAYS_DIR = "replays"
 #: Where relative checkpoint paths in records start from: the checkout holding this package.
@@ -97,22 +96,29 @@ class EpisodeKey:
                    str(record["switch"]))
 
 
-def identity_field(default: Any, legacy: Any = MISSING, *, write_default: bool = True) -> Any:
+def identity_field(default: Any, legacy: Any = MISSING, *, write_default: bool = True,
+                   recorded: Callable[[Mapping[str, Any]], Any] | None = None) -> Any:
     """A :class:`RunConfig` field that is part of the run's identity.
 
     ``legacy`` is the value to assume for records written before the field existed (default:
     ``default``, i.e. the field was added with the behaviour runs had before it).
     ``write_default=False`` leaves the field out of run.json and records while it has its
     default, so runs that do not use it stay byte-identical to those written before it existed.
+    ``recorded(config)``, for a field whose legacy value depends on the rest of the config (the
+    suite's shipped scene set, what the named policy read), is the value a stored config stands
+    for, with or without the field; a run whose value is what the config would stand for
+    without it leaves the field out.
     """
-    return field(default=default, metadata=identity_metadata(default, legacy, write_default))
+    return field(default=default,
+                 metadata=identity_metadata(default, legacy, write_default, recorded))
 
 
-def identity_metadata(default: Any, legacy: Any = MISSING,
-                      write_default: bool = True) -> dict[str, Any]:
+def identity_metadata(default: Any, legacy: Any = MISSING, write_default: bool = True,
+                      recorded: Callable[[Mapping[str, Any]], Any] | None = None
+                      ) -> dict[str, Any]:
     """Field metadata marking identity (for fields that need a ``default_factory``)."""
     return {"identity": True, "legacy": default if legacy is MISSING else legacy,
-            "write_default": write_default}
+            "write_default": write_default, "recorded": recorded}
 
 
 @dataclass(frozen=True)
@@ -153,7 +159,7 @@ class RunConfig:
     #: (:meth:`SceneSet.digest`). Written only when it is not the set shipped when the field was
     #: added (:data:`LEGACY_SCENE_DIGESTS`), which is what a record without it played; so a
     #: regenerated scene file cannot be resumed into, or paired with, runs of the shipped one.
-    scenes: str | None = identity_field(None, write_default=False)
+    scenes: str | None = identity_field(None, write_default=False, recorded=recorded_scenes)
     #: An injected world (``--env-factory``) as ``"module:attribute"``; None is CoMani's
     #: simulator (written only when injected, so records of the simulator are unchanged). A
     #: resume without the injection would mix two worlds in one SR. The episode function is not
@@ -164,7 +170,7 @@ class RunConfig:
     #: declares, sorted): an oracle's run, never a perception result. Written only where it
     #: differs from what the policy read before runs recorded it (:data:`LEGACY_PRIVILEGED`),
     #: so records of the scripted expert and of every learned policy are unchanged.
-    privileged: tuple[str, ...] = identity_field(())
+    privileged: tuple[str, ...] = identity_field((), recorded=recorded_privileged)
     #: What an action does (:data:`comani.sim.dynamics.SIM_VERSION`, set by the request);
     #: written only above the legacy version 1, so older records read as version 1.
     sim_version: str = identity_field(LEGACY_SIM_VERSION, write_default=False)
@@ -188,25 +194,23 @@ class RunConfig:
         out = asdict(self)
         out["tasks"] = list(self.tasks)
         out["task_code_ids"] = list(self.task_code_ids)
-        if self.scenes == LEGACY_SCENE_DIGESTS.get(self.suite):
-            out["scenes"] = None  # the shipped set: what a record without the field played
-        if tuple(self.privileged) == LEGACY_PRIVILEGED.get(self.policy, ()):
-            del out["privileged"]  # what a record without the field was handed
-        else:
-            out["privileged"] = list(self.privileged)
+        out["privileged"] = list(self.privileged)
         for f in fields(self):  # fields written only where they change what was run
-            if not f.metadata.get("write_default", True) and out[f.name] == f.default:
+            stands_for = f.metadata.get("recorded")
+            if stands_for is not None and _plain(out[f.name]) == _plain(
+                    stands_for({k: v for k, v in out.items() if k != f.name})):
+                del out[f.name]  # what a record without the field played
+            elif not f.metadata.get("write_default", True) and out[f.name] == f.default:
                 del out[f.name]
         return out
 
 
 def identity_of(config: Mapping[str, Any]) -> dict[str, Any]:
     """The identity stored in a run.json or a record's ``config`` (older ones: legacy values)."""
-    out = {f.name: _plain(config.get(f.name, f.metadata["legacy"])) for f in fields(RunConfig)
-           if f.metadata.get("identity")}
+    out = {f.name: _plain(f.metadata["recorded"](config) if f.metadata.get("recorded")
+                          else config.get(f.name, f.metadata["legacy"]))
+           for f in fields(RunConfig) if f.metadata.get("identity")}
     out["checkpoint"] = config.get("checkpoint_sha256") or config.get("checkpoint")
-    out["scenes"] = recorded_scenes(config)
-    out["privileged"] = list(recorded_privileged(config))
     return out
 
 

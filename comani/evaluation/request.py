@@ -156,7 +156,7 @@ class EvaluationRequest:
         checkpoint = self.checkpoint
         if self.isolated:  # its module is imported by a child only, never by the evaluator
             try:
-                point_mode, privileged, found = probe_policy(
+                declared, found = probe_policy(
                     self.policy, variant=self.variant, suite=suite.value,
                     policy_kwargs=self.policy_kwargs, default_checkpoint=checkpoint is None)
             except IsolationError as exc:
@@ -166,7 +166,6 @@ class EvaluationRequest:
             # and any privileged keys
             declared = declarations(resolve(self.policy, POLICIES, "policy"),
                                     variant=self.variant, **self.policy_kwargs)
-            point_mode, privileged = declared.point_mode, declared.privileged
             found = None
             if checkpoint is None:
                 found = default_checkpoint(self.policy, self.variant, suite=suite.value,
@@ -189,7 +188,8 @@ class EvaluationRequest:
             checkpoint_sha256=sha, variant=self.variant, record=self.record,
             max_steps=self.max_steps, image_size=self.image_size,
             policy_kwargs=dict(self.policy_kwargs), perception=self.perception_name,
-            point_mode=point_mode, privileged=privileged, device=self.device, scenes=scenes,
+            point_mode=declared.point_mode, privileged=declared.privileged, device=self.device,
+            scenes=scenes,
             env_factory=injected(self.env_factory),
             sim_version=SIM_VERSION)
         return config, chosen, checkpoint
