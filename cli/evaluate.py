@@ -208,6 +208,9 @@ def evaluate(
         console.print(f"[yellow]episodes that failed with an error:[/] {errors} (reasons in "
                       "episodes.jsonl, result.error)")
     console.print(f"tables: comani table {escape(str(summary.out_dir))}")
+    if summary.under_trained:
+        console.print(f"[yellow]under-trained:[/] {escape(summary.under_trained)}; its records "
+                      "and tables say so (not a result of the method at its config)")
     if summary.unevaluated:
         kinds = "; ".join(f"{kind} x{count}: {summary.not_evaluated_reasons[kind]}"
                           for kind, count in sorted(summary.not_evaluated.items()))

@@ -194,6 +194,24 @@ class EpisodeRecord:
         values.setdefault("result", None)  # an error record may leave it out
         return cls(**values, extra={k: v for k, v in raw.items() if k not in known})
 
+def shortfall(trained_on: Any) -> str | None:
+    """Why a record's model counts as under-trained, from ``trained_on["training"]``
+    (comani.provenance.training_length): its last run stopped before its planned steps, or
+    the lineage trained fewer steps than the named config's recipe. None when it trained to
+    length or the record does not say (older records, unknown training data)."""
+    training = trained_on.get("training") if isinstance(trained_on, Mapping) else None
+    if not isinstance(training, Mapping):
+        return None
+    step, run_steps = training.get("step"), training.get("run_steps")
+    if isinstance(step, int) and isinstance(run_steps, int) and step < run_steps:
+        return f"its training stopped at step {step:,} of {run_steps:,}"
+    steps, recipe_steps = training.get("steps"), training.get("recipe_steps")
+    if isinstance(steps, int) and isinstance(recipe_steps, int) and steps < recipe_steps:
+        return (f"trained {steps:,} steps, {training.get('config') or 'its config'}'s recipe "
+                f"is {recipe_steps:,}")
+    return None
+
+
 
 def _need(mapping: Any, keys: Iterable[str], what: str, where: str) -> None:
     if not isinstance(mapping, Mapping):

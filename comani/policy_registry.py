@@ -53,6 +53,8 @@ TRAINERS: dict[str, str] = {
 #: even when the user did not say.
 DEFAULT_CHECKPOINTS: dict[str, str] = {
     "graphpoint": "policies.graphpoint:default_checkpoint",
+    **{name: f"policies.baselines.{name}:default_checkpoint"
+       for name in ("dp3", "point_policy", "act", "diffusion_policy", "point_bridge", "cbf")},
 }
 
 #: Registered policies that learn nothing (their records say "none", not "unknown").

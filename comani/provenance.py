@@ -78,28 +78,57 @@ def checkpoint_provenance(checkpoint: str | Path | None) -> dict[str, Any] | Non
     """The provenance of a checkpoint file or run directory; None when it has none (older
     checkpoints, other formats, remote policies). A sidecar counts only for the exact file it
     was written for: a retrained file at the same path does not inherit it."""
-    if checkpoint is None:
-        return None
-    path = Path(checkpoint)
-    if path.is_dir():
-        found = latest_checkpoint(path)
-        if found is None:
-            return None
-        path = found
-    if not path.is_file():
+    path = _checkpoint_file(checkpoint)
+    if path is None:
         return None
     sidecar = sidecar_path(path)
     if sidecar.exists():
         data = json.loads(sidecar.read_text())
         if data.get("checkpoint_sha256") == sha256_of(path):
             return data["provenance"]
+    state = _checkpoint_state(path)
+    return None if state is None else state.get("provenance")
+
+
+def _checkpoint_file(checkpoint: str | Path | None) -> Path | None:
+    """The file a checkpoint path names (a run directory: its latest step), if there is one."""
+    if checkpoint is None:
+        return None
+    path = Path(checkpoint)
+    if path.is_dir():
+        path = latest_checkpoint(path)
+    return path if path is not None and path.is_file() else None
+
+
+def _checkpoint_state(path: Path) -> dict[str, Any] | None:
     try:
         import torch
 
         state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception:  # not a torch checkpoint (a plugin's own format): training data unknown
+    except Exception:  # not a torch checkpoint (a plugin's own format): nothing to read
         return None
-    return state.get("provenance") if isinstance(state, dict) else None
+    return state if isinstance(state, dict) else None
+
+
+def training_length(checkpoint: str | Path | None) -> dict[str, Any] | None:
+    """How long the weights trained, as the checkpoint says: ``steps`` over its whole
+    warm-start lineage, the last run's ``step`` of its planned ``run_steps``, and, where the
+    trainer recorded the named config it followed (``recipe``), that config's name and step
+    count. None for checkpoints that do not say (other formats)."""
+    path = _checkpoint_file(checkpoint)
+    state = None if path is None else _checkpoint_state(path)
+    if state is None or not isinstance(state.get("step"), int):
+        return None
+    steps, lineage = state["step"], state.get("init_from")
+    while isinstance(lineage, Mapping):  # each warm start names the step it started from
+        steps += int(lineage.get("step") or 0)
+        lineage = lineage.get("init_from")
+    out: dict[str, Any] = {"steps": steps, "step": state["step"],
+                           "run_steps": (state.get("train_config") or {}).get("steps")}
+    recipe = state.get("recipe")
+    if isinstance(recipe, Mapping):
+        out.update(config=recipe.get("config"), recipe_steps=recipe.get("steps"))
+    return out
 
 
 def guard(policy: str, checkpoint: str | Path | None, tasks: Iterable[Task],
@@ -108,7 +137,8 @@ def guard(policy: str, checkpoint: str | Path | None, tasks: Iterable[Task],
     """Check the evaluated ``tasks`` against the checkpoint's training data.
 
     Returns what every record carries: ``training_data`` (known / unknown / none),
-    ``trained_on`` (:func:`provenance_summary`, None when unknown), ``allow_leakage`` and
+    ``trained_on`` (:func:`provenance_summary` and, under ``training``, :func:`training_length`;
+    None when unknown), ``allow_leakage`` and
     ``leakage`` (paper index -> the overlaps, as text). Raises
     :class:`~comani.tasks.leakage.LeakageError` (one line naming each overlap) when an OOD
     composition was trained on and ``allow_leakage`` is off, and
@@ -135,6 +165,9 @@ def guard(policy: str, checkpoint: str | Path | None, tasks: Iterable[Task],
     for overlap in overlaps:
         leakage.setdefault(str(overlap.evaluated.paper_index.value), []).append(str(overlap))
     trained_on = provenance_summary(provenance)
+    length = training_length(checkpoint)
+    if length is not None:
+        trained_on["training"] = length
     if mismatch:
         trained_on["perception_mismatch"] = mismatch
     return {"training_data": TRAINING_DATA_KNOWN, "allow_leakage": allow_leakage,

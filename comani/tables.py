@@ -32,6 +32,8 @@ UNSTATED_SWITCH = "ES/SS?"
 #: What the note of a run whose policy read privileged state says (:func:`privileged`); LaTeX
 #: prints it under the table, as the leakage footnote, since it changes what the row means.
 PRIVILEGED_PHRASE = "read privileged simulator state"
+#: Marks a row whose model trained shorter than planned (comani.episode_records.shortfall).
+UNDER_TRAINED_NOTE = "under-trained"
 
 #: Default metric per suite, as the paper reports them.
 DEFAULT_METRIC = {Suite.MOD: "sr", Suite.ACT: "acsr", Suite.SEQ: "sr_2_ordered_prefix"}
@@ -187,6 +189,8 @@ def _our_rows(episodes: pd.DataFrame, columns: Sequence[Column],
             label = base + label.removeprefix(full)
         if (part.get("training_data", pd.Series(dtype=str)) == TRAINING_DATA_UNKNOWN).any():
             label += f" ({UNKNOWN_TRAINING_NOTE})"
+        if part.get("under_trained", pd.Series(dtype=str)).astype(bool).any():
+            label += f" ({UNDER_TRAINED_NOTE})"
         leaked = _leaked_cells(part, columns)
         cells = tuple(Cell(*values.get((run, c.metric, _cell_key(c)), (None, False)),
                            leaked=_cell_key(c) in leaked) for c in columns)
@@ -289,7 +293,8 @@ def build_table(
         notes.append(f"({UNKNOWN_TRAINING_NOTE}): the policy carries no training provenance "
                      "(remote or plug-in), so OOD cells could not be checked for leakage.")
     if episodes is not None and not episodes.empty:
-        notes += differing_settings(episodes) + off_protocol(episodes) + privileged(episodes)
+        notes += (differing_settings(episodes) + off_protocol(episodes) + privileged(episodes)
+                  + under_trained(episodes))
     notes.append("Means weight every task equally; task numbers are paper indices (Table I).")
     return ResultTable(title, suite, columns, rows, switch_column, notes)
 
@@ -341,6 +346,20 @@ def privileged(episodes: pd.DataFrame) -> list[str]:
         if handed:
             notes.append(f"{run} {PRIVILEGED_PHRASE} ({handed}): an oracle's rates, not a "
                          "perception result.")
+    return notes
+
+
+def under_trained(episodes: pd.DataFrame) -> list[str]:
+    """A note per run whose model trained shorter than planned: its rates are not the method's
+    result at that config."""
+    if "under_trained" not in episodes:
+        return []
+    notes = []
+    for run, part in episodes.groupby("run", sort=False):
+        reasons = "; ".join(reason for reason in part["under_trained"].unique() if reason)
+        if reasons:
+            notes.append(f"{run} ({UNDER_TRAINED_NOTE}): {reasons}; not a result of the "
+                         "method at this config.")
     return notes
 
 
@@ -464,7 +483,8 @@ def to_latex(table: ResultTable) -> str:
     if LEAKAGE_FOOTNOTE in table.notes:  # printed, not only a comment: the cells depend on it
         footnote = latex_escape(LEAKAGE_FOOTNOTE.removeprefix(LEAKAGE_MARK).strip())
         lines.append(rf"\par $^{{\dagger}}$ {footnote}")
-    lines += [rf"\par {latex_escape(note)}" for note in table.notes if PRIVILEGED_PHRASE in note]
+    lines += [rf"\par {latex_escape(note)}" for note in table.notes
+              if PRIVILEGED_PHRASE in note or f"({UNDER_TRAINED_NOTE})" in note]
     return "\n".join(lines) + "\n"
 
 

@@ -458,3 +458,42 @@ def _real_episode_noting_the_perception(env, policy, task, init_index, **kwargs)
     result = run_episode(env, policy, task, init_index, **kwargs)
     _PERCEPTION_SEEN.append((env.perception.mode, dict(env.perception.status)))
     return result
+
+
+# -- the shipped models ----------------------------------------------------------------------
+
+
+def test_a_shipped_baseline_is_what_runs_without_a_checkpoint(dataset_path: Path, tmp_path: Path,
+                                                              monkeypatch) -> None:
+    """Where a baseline's suite model ships, the factory and the evaluator load it when no
+    checkpoint is named (CoMani-Seq the Mod one), and the run records its hash; asking for an
+    untrained config, or a suite with none shipped, still gets no weights."""
+    import hashlib
+
+    from comani.evaluation import fakes
+    from comani.evaluation.runner import evaluate
+    from comani.policy_registry import default_checkpoint
+    from policies.baselines.spec import BaselineSpec
+    from policies.common.training import export_for_inference
+
+    spec = get_spec("cbf")
+    trained = spec.train(dataset_path, config="tiny", steps=2, out_dir=tmp_path / "run")
+    shipped = tmp_path / "checkpoints" / "cbf-small-mod.pt"
+    export_for_inference(trained, shipped)
+    monkeypatch.setattr(BaselineSpec, "shipped_checkpoint",
+                        lambda self, suite="mod": tmp_path / "checkpoints"
+                        / f"{self.name}-small-{'mod' if suite == 'seq' else suite}.pt")
+
+    assert spec.default_checkpoint(suite="seq") == shipped
+    assert default_checkpoint("cbf", suite="mod") == str(shipped)
+    assert default_checkpoint("cbf", suite="act") is None  # none shipped for Act
+    assert default_checkpoint("cbf", suite="mod", config="tiny") is None
+    assert default_checkpoint("dp3", suite="mod") is None
+    loaded = spec.make_policy().model.state_dict()
+    for key, value in torch.load(shipped, weights_only=True)["model"].items():
+        assert torch.equal(loaded[key].to(value.dtype), value), key
+
+    evaluate("cbf", "mod", tasks="0", trials=1, out_dir=tmp_path / "eval", progress=False,
+             env_factory=fakes.make_env, max_steps=20)
+    run = json.loads((tmp_path / "eval" / "run.json").read_text())
+    assert run["checkpoint_sha256"] == hashlib.sha256(shipped.read_bytes()).hexdigest()

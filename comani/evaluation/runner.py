@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from comani import __version__
-from comani.episode_records import EPISODES_FILE, EpisodeRecord
+from comani.episode_records import EPISODES_FILE, EpisodeRecord, shortfall
 from comani.evaluation.backends import check_backend_options, make_backend
 from comani.evaluation.records import (
     EpisodeKey,
@@ -120,6 +120,8 @@ class RunSummary:
     #: then; pool processes on their first episode) and to play the episodes after that.
     setup_s: float = 0.0
     play_s: float = 0.0
+    #: Why the evaluated model counts as under-trained (comani.episode_records.shortfall).
+    under_trained: str | None = None
 
     @property
     def success_rate(self) -> float:
@@ -188,18 +190,18 @@ def evaluate_request(request: EvaluationRequest, *,
     worker_config = request.worker_config(config, checkpoint_path, out)
     plan = plan_episodes(chosen, config.trials, request.switch, request.seed)
     summary, todo = _resume_state(out, config, plan)
-    if not todo:  # nothing to write: no lock, so a finished run may sit in a read-only place
-        return summary
-    out.mkdir(parents=True, exist_ok=True)
-    with run_lock(out):
-        summary, todo = _resume_state(out, config, plan)  # as it is now that we hold the lock
-        if todo:
-            runner = make_backend(request.backend, worker_config, request.workers,
-                                  request.ray_address)
-            try:
-                _play(runner, out, config, todo, summary, progress, training)
-            finally:
-                runner.close()
+    if todo:  # else nothing to write: no lock, so a finished run may sit in a read-only place
+        out.mkdir(parents=True, exist_ok=True)
+        with run_lock(out):
+            summary, todo = _resume_state(out, config, plan)  # as it is now that we hold the lock
+            if todo:
+                runner = make_backend(request.backend, worker_config, request.workers,
+                                      request.ray_address)
+                try:
+                    _play(runner, out, config, todo, summary, progress, training)
+                finally:
+                    runner.close()
+    summary.under_trained = shortfall(training.get("trained_on"))
     return summary
 
 

@@ -25,6 +25,7 @@ from comani.episode_records import (
     is_error_record,
     read_record_lines,
     recorded_privileged,
+    shortfall,
 )
 from comani.errors import CoManiFileNotFoundError, CoManiValueError
 from comani.metrics.failures import classify_failure
@@ -125,6 +126,8 @@ def parse_record(raw: Any, where: str) -> dict[str, Any]:
         "privileged": ", ".join(recorded_privileged({**(record.config or {}),
                                                       "policy": str(record.policy)}, where)),
         "training_data": str(record.training_data or "unrecorded"),
+        # why the model counts as under-trained ("" when it does not, or nothing says)
+        "under_trained": shortfall(record.trained_on) or "",
         "switches": classify_switches(result),
         # why it failed (comani.metrics.failures): None for an ACSR success
         "failure": failure,

@@ -376,7 +376,9 @@ def train_baseline(policy: str, model_cls: type[BaselineModel], presets: Mapping
                         extra={"normalizer": normalizer.state_dict(),
                                "embeddings": embeddings.state_dict(),
                                "train_summary": dataset.summary()},
-                        resume=resume, init_from=init, deadline=deadline)
+                        resume=resume, init_from=init, deadline=deadline,
+                        recipe=({"config": config, "steps": presets[config].steps}
+                                if isinstance(config, str) else None))
     return result.checkpoint
 
 

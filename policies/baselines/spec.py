@@ -47,7 +47,10 @@ class BaselineSpec:
     def make_policy(self, checkpoint: str | Path | None = None, variant: str | None = None,
                     **kwargs: Any) -> Any:
         """A trained baseline behind the policy protocol (a checkpoint file or training
-        directory; without one an untrained model, for wiring checks only)."""
+        directory; without one the shipped CoMani-Mod model where one ships, else an untrained
+        model, for wiring checks only)."""
+        if checkpoint is None:
+            checkpoint = self.default_checkpoint(variant, kwargs.get("config"))
         loader: Callable[..., Any] = load_target(self.loader)
         return loader(self.name, self.model_class(), self.presets(), self.config_class(),
                       checkpoint, variant, **kwargs)
@@ -65,6 +68,23 @@ class BaselineSpec:
                        out_dir if out_dir is not None else f"runs/train/{self.name}", resume,
                        variant, **train_overrides)
 
+    def shipped_checkpoint(self, suite: str = "mod") -> Path:
+        """Where the model trained on ``suite``'s ID tasks ships (CoMani-Seq: the Mod one, as
+        in the paper), whether or not it exists."""
+        suite = "mod" if suite.lower() == "seq" else suite.lower()
+        package = Path(__file__).parent / self.name
+        return package / "checkpoints" / f"{self.name}-small-{suite}.pt"
+
+    def default_checkpoint(self, variant: str | None = None, config: str | None = None,
+                           suite: str | None = None, **_: Any) -> Path | None:
+        """What the evaluator loads when no checkpoint is named: the evaluated suite's shipped
+        model where one ships, nothing when an untrained ``config`` is asked for (or none
+        ships: the loader then builds an untrained model and says so)."""
+        if variant is not None or config is not None:
+            return None
+        shipped = self.shipped_checkpoint(suite or "mod")
+        return shipped if shipped.exists() else None
+
     def lazy_attributes(self, attribute: str) -> Any:
         """A package-level ``__getattr__``: the config and model classes by their own names
         (``ACTModel``), imported on first use."""
@@ -75,7 +95,7 @@ class BaselineSpec:
                              f"{attribute!r}")
 
     def exported_names(self) -> list[str]:
-        return ["SPEC", "PRESETS", "make_policy", "train",
+        return ["SPEC", "PRESETS", "default_checkpoint", "make_policy", "train",
                 self.config.partition(":")[2], self.model.partition(":")[2]]
 
 

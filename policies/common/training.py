@@ -310,6 +310,7 @@ def train_loop(
     resume: bool = True,
     init_from: Mapping[str, Any] | None = None,
     deadline: float | None = None,
+    recipe: Mapping[str, Any] | None = None,
 ) -> TrainResult:
     """Optimise ``model.compute_loss`` for ``cfg.steps`` steps; return the final checkpoint.
 
@@ -325,6 +326,10 @@ def train_loop(
 
     ``deadline`` (a ``time.monotonic()`` value; default: ``cfg.time_limit_s`` from now) ends the
     run early with a checkpoint, leaving time to write it; the same call later continues.
+
+    ``recipe`` (``{"config": name, "steps": n}``: the named config followed and its own step
+    count) goes into every checkpoint, so an evaluation can tell a model trained to length from
+    one trained shorter (``--steps``, a cut-off run; comani.provenance.training_length).
 
     One training per ``out_dir`` at a time (a ``LOCK`` as :mod:`comani.run_dir` takes it): a
     second one would interleave its checkpoints with the first's.
@@ -379,7 +384,8 @@ def train_loop(
         provenance = dataset_provenance(dataset, init_from)
     write_atomically(out_dir / RUN_FILE, json.dumps(
         {"policy": policy, "code_version": version, "config": dict(config),
-         "train_config": cfg.to_dict(), "dataset_hash": dataset_hash, "init_from": lineage},
+         "train_config": cfg.to_dict(), "dataset_hash": dataset_hash, "init_from": lineage,
+         "recipe": dict(recipe) if recipe else None},
         indent=2, default=str))
 
     def save(at_step: int) -> Path:
@@ -392,6 +398,7 @@ def train_loop(
             "scheduler": scheduler.state_dict(), "torch_rng": torch.get_rng_state(),
             "cuda_rng": torch.cuda.get_rng_state(device) if device.type == "cuda" else None,
             "extra": dict(extra or {}), "init_from": lineage, "provenance": provenance,
+            "recipe": dict(recipe) if recipe else None,
         }, partial)
         os.replace(partial, path)  # a crash mid-write never leaves a truncated step_*.pt
         for old in sorted(checkpoint_dir(out_dir).glob("step_*.pt"))[:-max(cfg.keep_last, 1)]:

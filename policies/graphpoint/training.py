@@ -25,7 +25,7 @@ from policies.common.dataset import WindowDataset
 from policies.common.language import EmbeddingCache, get_text_encoder
 from policies.common.normalization import Normalizer
 from policies.common.training import TrainConfig, load_checkpoint, resume_checkpoint, train_loop
-from policies.graphpoint.configuration_graphpoint import GraphPointConfig, get_config
+from policies.graphpoint.configuration_graphpoint import PRESETS, GraphPointConfig, get_config
 from policies.graphpoint.modeling_graphpoint import OBS_KEYS, GraphPointModel
 
 POLICY_NAME = "graphpoint"
@@ -144,6 +144,8 @@ def train(data: str | Path | Sequence[str | Path], config: str | GraphPointConfi
     result = train_loop(
         model, dataset, train_config, out_dir, policy=POLICY_NAME, config=cfg.to_dict(),
         dataset_hash=dataset.fingerprint(), resume=resume, init_from=init, deadline=deadline,
+        recipe=({"config": config, "steps": PRESETS[config].steps} if isinstance(config, str)
+                else None),
         extra={"normalizer": model.normalizer.state_dict(),
                "language": model.language.state_dict(), "dataset": dataset.summary()},
     )

@@ -10,6 +10,7 @@ SPEC = BaselineSpec(
     model="policies.baselines.act.modeling_act:ACTModel",
 )
 PRESETS = SPEC.presets()
+default_checkpoint = SPEC.default_checkpoint
 make_policy = SPEC.make_policy
 train = SPEC.train
 __getattr__ = SPEC.lazy_attributes

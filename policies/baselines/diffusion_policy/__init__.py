@@ -11,6 +11,7 @@ SPEC = BaselineSpec(
     model="policies.baselines.diffusion_policy.modeling_diffusion_policy:DiffusionPolicyModel",
 )
 PRESETS = SPEC.presets()
+default_checkpoint = SPEC.default_checkpoint
 make_policy = SPEC.make_policy
 train = SPEC.train
 __getattr__ = SPEC.lazy_attributes

@@ -10,6 +10,7 @@ SPEC = BaselineSpec(
     model="policies.baselines.dp3.modeling_dp3:DP3Model",
 )
 PRESETS = SPEC.presets()
+default_checkpoint = SPEC.default_checkpoint
 make_policy = SPEC.make_policy
 train = SPEC.train
 __getattr__ = SPEC.lazy_attributes

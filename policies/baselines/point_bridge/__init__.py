@@ -10,6 +10,7 @@ SPEC = BaselineSpec(
     model="policies.baselines.point_bridge.modeling_point_bridge:PointBridgeModel",
 )
 PRESETS = SPEC.presets()
+default_checkpoint = SPEC.default_checkpoint
 make_policy = SPEC.make_policy
 train = SPEC.train
 __getattr__ = SPEC.lazy_attributes

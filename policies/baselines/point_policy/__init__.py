@@ -20,6 +20,7 @@ SPEC = BaselineSpec(
 )
 PRESETS = SPEC.presets()
 train = SPEC.train
+default_checkpoint = SPEC.default_checkpoint
 __getattr__ = SPEC.lazy_attributes
 __all__ = SPEC.exported_names()
 

@@ -1,0 +1,88 @@
+#!/usr/bin/env bash
+# The paper's baselines trained and evaluated as its tables ran them (issue #20, item 6).
+#
+#   bash scripts/baselines.sh data               # the observations the image / point-cloud / track baselines read
+#   bash scripts/baselines.sh train NAME...      # `small`, its full step count, one torch thread each, two at a time
+#   bash scripts/baselines.sh export NAME...     # the small inference copy that ships (policies/baselines/NAME/checkpoints/)
+#   bash scripts/baselines.sh evaluate NAME...   # SUITE's ID + OOD tasks, TRIALS per task, ES, WORKERS, from the shipped copy
+#   bash scripts/baselines.sh table NAME...      # the rows beside the paper's
+#
+# SUITE=mod (default) or act picks the training data (that suite's ID demonstrations) and the
+# evaluated suite; SUITE=seq evaluates the Mod models on CoMani-Seq (the paper runs Seq with the
+# Mod model; `train` and `data` refuse it). Every baseline trains with --exclude-ood-anywhere
+# (the rule the GraphPoint models follow: Mod ID 7 is Act OOD 7, Act ID 1 is Mod OOD 13) and is
+# evaluated from the exported copy, so a committed run re-runs from a clone. Each stage resumes:
+# rerun the same command after an interruption. The file each baseline reads:
+#   point_bridge, cbf           datasets/SUITE.hdf5 (entity points, as generated)
+#   dp3, act, diffusion_policy  datasets/SUITE-rgb-points.hdf5 (rgb 128² + scene points, `data`)
+#   point_policy                datasets/SUITE-tracks.hdf5 (entity points as tracks, `data`)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+SUITE=${SUITE:-mod}
+TRIALS=${TRIALS:-10}
+WORKERS=${WORKERS:-2}
+COMANI=${COMANI:-.venv/bin/comani}
+export MUJOCO_GL=${MUJOCO_GL:-egl} OMP_NUM_THREADS=1
+TRAINED_ON=$([ "$SUITE" = seq ] && echo mod || echo "$SUITE")  # the suite whose model runs
+DATA=${DATA:-datasets/$TRAINED_ON.hdf5}
+
+data_of() {
+    case "$1" in
+    dp3 | act | diffusion_policy) echo "${DATA%.hdf5}-rgb-points.hdf5" ;;
+    point_policy) echo "${DATA%.hdf5}-tracks.hdf5" ;;
+    *) echo "$DATA" ;;
+    esac
+}
+train_dir() { echo "runs/train/$1-small-$TRAINED_ON"; }
+shipped() { echo "policies/baselines/$1/checkpoints/$1-small-$TRAINED_ON.pt"; }
+need() { [ -f "$1" ] || { echo "no $1: $2" >&2; exit 2; }; }
+no_seq() { [ "$SUITE" != seq ] || { echo "SUITE=seq runs the Mod models: $1 with SUITE=mod" >&2; exit 2; }; }
+
+stage=${1:-}
+shift || true
+case "$stage" in
+data)
+    no_seq data
+    need "$DATA" "run 'comani generate --suite $SUITE --out $DATA' first"
+    mkdir -p runs/train
+    [ -f "$(data_of dp3)" ] || /usr/bin/time -v $COMANI dataset add-obs "$DATA" --obs rgb,scene_points \
+        --workers 2 --out "$(data_of dp3)" 2>&1 | tee "runs/train/add-obs-$SUITE-rgb-points.log"
+    [ -f "$(data_of point_policy)" ] || /usr/bin/time -v $COMANI dataset add-obs "$DATA" \
+        --point-mode track --workers 2 --out "$(data_of point_policy)" 2>&1 | tee "runs/train/add-obs-$SUITE-tracks.log"
+    ;;
+train)
+    no_seq train
+    [ $# -gt 0 ] || { echo "name the baselines to train" >&2; exit 2; }
+    mkdir -p runs/train
+    while [ $# -gt 0 ]; do  # two at a time: the machine has two cores
+        for name in "$1" "${2:-}"; do
+            [ -n "$name" ] || continue
+            need "$(data_of "$name")" "run 'SUITE=$SUITE bash scripts/baselines.sh data' first"
+            $COMANI train --policy "$name" --config small --data "$(data_of "$name")" \
+                --exclude-ood-anywhere --out "$(train_dir "$name")" > "$(train_dir "$name").log" 2>&1 &
+        done
+        wait
+        shift; [ $# -gt 0 ] && shift
+    done
+    ;;
+export)
+    no_seq export
+    for name in "$@"; do $COMANI export-checkpoint "$(train_dir "$name")" "$(shipped "$name")"; done
+    ;;
+evaluate)
+    for name in "$@"; do
+        need "$(shipped "$name")" "run 'SUITE=$TRAINED_ON bash scripts/baselines.sh export $name' first"
+        $COMANI evaluate --policy "$name" --suite "$SUITE" --checkpoint "$(shipped "$name")" \
+            --trials "$TRIALS" --workers "$WORKERS" --out "results/runs/$name-small-$TRAINED_ON-$SUITE"
+    done
+    ;;
+table)
+    runs=()
+    for name in "$@"; do runs+=("results/runs/$name-small-$TRAINED_ON-$SUITE"); done
+    $COMANI table "${runs[@]}" --reference paper
+    ;;
+*)
+    echo "usage: [SUITE=mod|act|seq] bash scripts/baselines.sh data | train NAME... | export NAME... | evaluate NAME... | table NAME..." >&2
+    exit 2
+    ;;
+esac
