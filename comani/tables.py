@@ -9,7 +9,7 @@ the records arrived in, because columns come from the registry, not from the rec
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 
 import pandas as pd
@@ -338,28 +338,28 @@ def off_protocol(episodes: pd.DataFrame) -> list[str]:
 def privileged(episodes: pd.DataFrame) -> list[str]:
     """A note per run whose policy was handed the simulator's truth (an oracle: its rates say
     nothing of perception, whatever else it learned)."""
-    if "privileged" not in episodes:
-        return []
-    notes = []
-    for run, part in episodes.groupby("run", sort=False):
-        handed = "; ".join(value for value in part["privileged"].unique() if value)
-        if handed:
-            notes.append(f"{run} {PRIVILEGED_PHRASE} ({handed}): an oracle's rates, not a "
-                         "perception result.")
-    return notes
+    return _note_per_run(episodes, "privileged", lambda run, handed: (
+        f"{run} {PRIVILEGED_PHRASE} ({handed}): an oracle's rates, not a perception result."))
 
 
 def under_trained(episodes: pd.DataFrame) -> list[str]:
     """A note per run whose model trained shorter than planned: its rates are not the method's
     result at that config."""
-    if "under_trained" not in episodes:
+    return _note_per_run(episodes, "under_trained", lambda run, reasons: (
+        f"{run} ({UNDER_TRAINED_NOTE}): {reasons}; not a result of the method at this config."))
+
+
+def _note_per_run(episodes: pd.DataFrame, column: str,
+                  sentence: Callable[[str, str], str]) -> list[str]:
+    """``sentence(run, values)`` for each run with a non-empty ``column`` (its distinct values
+    joined), in the order the runs were given."""
+    if column not in episodes:
         return []
     notes = []
     for run, part in episodes.groupby("run", sort=False):
-        reasons = "; ".join(reason for reason in part["under_trained"].unique() if reason)
-        if reasons:
-            notes.append(f"{run} ({UNDER_TRAINED_NOTE}): {reasons}; not a result of the "
-                         "method at this config.")
+        values = "; ".join(value for value in part[column].unique() if value)
+        if values:
+            notes.append(sentence(str(run), values))
     return notes
 
 

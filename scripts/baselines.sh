@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The paper's baselines trained and evaluated as its tables ran them (issue #20, item 6).
 #
-#   bash scripts/baselines.sh data               # the observations the image / point-cloud / track baselines read
+#   bash scripts/baselines.sh data [KIND]        # what the image / point-cloud (rgb-points) and track (tracks) baselines read
 #   bash scripts/baselines.sh train NAME...      # `small`, its full step count, one torch thread each, two at a time
 #   bash scripts/baselines.sh export NAME...     # the small inference copy that ships (policies/baselines/NAME/checkpoints/)
 #   bash scripts/baselines.sh evaluate NAME...   # SUITE's ID + OOD tasks, TRIALS per task, ES, WORKERS, from the shipped copy
@@ -45,10 +45,15 @@ data)
     no_seq data
     need "$DATA" "run 'comani generate --suite $SUITE --out $DATA' first"
     mkdir -p runs/train
-    [ -f "$(data_of dp3)" ] || /usr/bin/time -v $COMANI dataset add-obs "$DATA" --obs rgb,scene_points \
-        --workers 2 --out "$(data_of dp3)" 2>&1 | tee "runs/train/add-obs-$SUITE-rgb-points.log"
-    [ -f "$(data_of point_policy)" ] || /usr/bin/time -v $COMANI dataset add-obs "$DATA" \
-        --point-mode track --workers 2 --out "$(data_of point_policy)" 2>&1 | tee "runs/train/add-obs-$SUITE-tracks.log"
+    kinds=${1:-"rgb-points tracks"}
+    case " $kinds " in *" rgb-points "*)
+        [ -f "$(data_of dp3)" ] || /usr/bin/time -v $COMANI dataset add-obs "$DATA" --obs rgb,scene_points \
+            --workers 2 --out "$(data_of dp3)" 2>&1 | tee "runs/train/add-obs-$SUITE-rgb-points.log" ;;
+    esac
+    case " $kinds " in *" tracks "*)
+        [ -f "$(data_of point_policy)" ] || /usr/bin/time -v $COMANI dataset add-obs "$DATA" \
+            --point-mode track --workers 2 --out "$(data_of point_policy)" 2>&1 | tee "runs/train/add-obs-$SUITE-tracks.log" ;;
+    esac
     ;;
 train)
     no_seq train
