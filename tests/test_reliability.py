@@ -34,6 +34,7 @@ from comani.evaluation.records import (
     portable_path,
     read_episodes,
     run_lock,
+    sha256_of,
 )
 from comani.evaluation.runner import evaluate
 from comani.evaluation.worker import EvaluationError
@@ -358,6 +359,40 @@ def test_committed_runs_store_no_absolute_paths_and_still_load() -> None:
         checkpoint = config.get("checkpoint")
         assert checkpoint is None or not Path(checkpoint).is_absolute(), run
     assert len(metrics.load_runs(runs)) > 0
+
+
+#: Committed runs whose weights a clone does not have, and why. Every other committed run's
+#: checkpoint is in the repository with the hash its records cite, so it re-runs from a clone.
+WEIGHTS_NOT_COMMITTED = {
+    **dict.fromkeys(
+        [f"table-v-{variant}-2500-mod"
+         for variant in ("full", "no_language", "raw_language", "absolute_coords")],
+        "Table V at one CPU budget: the four training checkpoints (optimiser state included, "
+        "which the records' hashes cover) stay out of git; scripts/table_v.sh retrains them"),
+    **dict.fromkeys(
+        [f"{name}-small-mod" for name in ("act", "diffusion_policy", "dp3", "point_policy")],
+        "smoke runs under checkers version 1 (docs/baselines.md), kept as the record of what "
+        "was measured then; their weights were never committed"),
+}
+
+
+def test_every_committed_run_cites_weights_a_clone_has() -> None:
+    """#20: a committed run names a checkpoint tracked by git, with the hash its records cite."""
+    listed = subprocess.run(["git", "ls-files", "-z", "policies", "results"], cwd=REPO,
+                            capture_output=True, text=True)
+    if listed.returncode != 0:
+        pytest.skip("not a git checkout")
+    tracked = set(listed.stdout.split("\0"))
+    for run in _committed_runs():
+        config = json.loads((run / RUN_FILE).read_text())
+        checkpoint = config.get("checkpoint")
+        if checkpoint is None or run.name in WEIGHTS_NOT_COMMITTED:
+            continue
+        assert checkpoint in tracked, (
+            f"results/runs/{run.name} cites {checkpoint}, which git does not track: export it "
+            "(comani export-checkpoint) into policies/, commit it and evaluate from the export")
+        assert sha256_of(REPO / checkpoint) == config["checkpoint_sha256"], run.name
+    assert set(WEIGHTS_NOT_COMMITTED) <= {run.name for run in _committed_runs()}
 
 
 def test_a_committed_run_resumes_from_a_clone_elsewhere(tmp_path: Path) -> None:
