@@ -13,11 +13,14 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 
 def portable_path(path: str | os.PathLike[str] | None) -> str | None:
     """A checkpoint or dataset path as records and provenance store it: relative to the
-    checkout when inside it (so a shipped file does not name the trainer's home)."""
+    checkout when inside it (so a shipped file does not name the trainer's home), else relative
+    to the working directory when inside that (an installed CoMani run from a project folder,
+    or another checkout's code run from this one); absolute otherwise. Runs are identified by
+    the files' hashes, so the path is for people."""
     if path is None:
         return None
     resolved = Path(path).resolve()
-    try:
-        return resolved.relative_to(REPO_ROOT).as_posix()
-    except ValueError:
-        return str(resolved)
+    for root in (REPO_ROOT, Path.cwd().resolve()):
+        if resolved.is_relative_to(root):
+            return resolved.relative_to(root).as_posix()
+    return str(resolved)

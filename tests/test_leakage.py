@@ -153,6 +153,21 @@ def test_a_dataset_inside_the_checkout_is_recorded_relative_to_it(tmp_path: Path
     assert dataset_provenance(_DemoDataset(pack.path))["datasets"] == provenance["datasets"]
 
 
+def test_paths_outside_the_checkout_are_stored_relative_to_the_working_directory(
+        tmp_path: Path, monkeypatch) -> None:
+    """An installed CoMani (or another checkout's code) run from a project folder stores that
+    folder's files as the project names them, not as the machine's absolute paths."""
+    from comani.paths import portable_path
+
+    project, elsewhere = tmp_path / "project", tmp_path / "elsewhere"
+    (project / "runs").mkdir(parents=True)
+    monkeypatch.chdir(project)
+    assert portable_path(project / "runs" / "w.pt") == "runs/w.pt"
+    assert portable_path("runs/w.pt") == "runs/w.pt"
+    assert portable_path(elsewhere / "w.pt") == str((elsewhere / "w.pt").resolve())
+    assert portable_path(Path(__file__)) == "tests/test_leakage.py"  # the checkout comes first
+
+
 def test_every_checkpoint_records_its_training_tasks_and_data_hashes(tmp_path: Path) -> None:
     from comani.evaluation.records import sha256_of
 
