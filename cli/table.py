@@ -165,15 +165,22 @@ def _print_comparisons(console, episodes, metric: str | None) -> None:
             pair = part[part["run"].isin([runs[0], other])]
             for note in tables.differing_settings(pair):
                 console.print(f"[yellow]{Suite(suite_name).title}: {escape(note)}[/yellow]")
-            try:
-                result = metrics.paired_comparison(part[part["run"] == runs[0]],
-                                                   part[part["run"] == other], wanted)
-            except ValueError as exc:
-                console.print(f"[yellow]{suite_name}: {escape(str(exc))}[/yellow]")
-                continue
-            unmatched = result.unmatched_a + result.unmatched_b
-            extra = f" ({unmatched} unpaired episodes ignored)" if unmatched else ""
-            console.print(f"{Suite(suite_name).title}: {result.summary()}{extra}", markup=False)
+            # all tasks, then ID and OOD apart: the benchmark's question is the OOD drop
+            splits = [("", pair)] + [(f" {split.upper()}", pair[pair["split"] == split])
+                                     for split in ("id", "ood")
+                                     if pair["split"].eq(split).any()]
+            for group, episodes_of in (splits if len(splits) > 2 else splits[:1]):
+                try:
+                    result = metrics.paired_comparison(episodes_of[episodes_of["run"] == runs[0]],
+                                                       episodes_of[episodes_of["run"] == other],
+                                                       wanted)
+                except ValueError as exc:
+                    console.print(f"[yellow]{suite_name}{group}: {escape(str(exc))}[/yellow]")
+                    continue
+                unmatched = result.unmatched_a + result.unmatched_b
+                extra = f" ({unmatched} unpaired episodes ignored)" if unmatched else ""
+                console.print(f"{Suite(suite_name).title}{group}: {result.summary()}{extra}",
+                              markup=False)
 
 
 def failures(

@@ -223,6 +223,9 @@ def test_cli_prints_tables_latex_csv_and_comparison(tmp_path):
     assert shown.exit_code == 0, shown.output
     assert "CoMani-Act ACSR" in shown.output and "GraphPoint SS (paper)" in shown.output
     assert "exact McNemar p = " in shown.output and "only A 40, only B 0" in shown.output
+    flat = " ".join(shown.output.split())  # and ID and OOD apart (7 and 3 tasks of 10 trials)
+    assert "CoMani-Act ID: graphpoint ES vs dp3 ES (acsr, 70 paired episodes)" in flat
+    assert "CoMani-Act OOD: graphpoint ES vs dp3 ES (acsr, 30 paired episodes)" in flat
     latex = runner.invoke(_app(), ["table", str(a), "--latex"])
     assert latex.exit_code == 0 and r"\begin{tabular}" in latex.output
     out = tmp_path / "tasks.csv"
