@@ -48,9 +48,22 @@ def train_columns() -> tuple[Any, ...]:
                     "{task.fields[rate]}", eta="eta")
 
 
+#: Seconds between the plain progress lines written where no terminal shows a live bar.
+LINE_INTERVAL_S = 60.0
+
+
 def rich_progress(columns: Callable[[], tuple[Any, ...]], console: Any | None = None
                   ) -> ProgressFactory:
-    """A factory of bars drawn with rich in ``columns`` on ``console`` (default: stdout)."""
+    """A factory of bars drawn with rich in ``columns`` on ``console`` (default: stdout).
+
+    Where the console is not a terminal (a log file, ``nohup``, CI) a live bar would show
+    nothing until the end, so each bar writes a plain line instead, every
+    :data:`LINE_INTERVAL_S` seconds and when it completes."""
+    from rich.console import Console
+
+    console = console if console is not None else Console()
+    if not console.is_terminal:
+        return lambda: _LineBar(console)
     display = _Display(columns, console)
     return lambda: _RichBar(display)
 
@@ -98,3 +111,50 @@ class _RichBar(ProgressBar):
         if self.task is not None:
             self.task = None
             self.display.release()
+
+
+class _LineBar(ProgressBar):
+    """A bar as occasional plain lines: done/total, its display fields, elapsed and ETA."""
+
+    def __init__(self, console: Any, interval_s: float | None = None) -> None:
+        self.console, self.interval_s = console, interval_s
+        self.total, self.done, self.description, self.fields = 0, 0, "", {}
+        self.started = self.last_line = 0.0
+
+    def start(self, total: int, description: str, *, completed: int = 0,
+              **fields: Any) -> None:
+        import time
+
+        self.total, self.done, self.fields = total, completed, dict(fields)
+        self.description = description
+        self.started = self.last_line = time.monotonic()
+
+    def advance(self, n: int = 1, **fields: Any) -> None:
+        import time
+
+        self.done += n
+        self.fields.update(fields)
+        now = time.monotonic()
+        interval = LINE_INTERVAL_S if self.interval_s is None else self.interval_s
+        if (n and self.done >= self.total) or now - self.last_line >= interval:
+            self.last_line = now
+            self._write(now)
+
+    def _write(self, now: float) -> None:
+        elapsed = now - self.started
+        share = self.done / self.total if self.total else 1.0
+        eta = (f", ETA {_clock(elapsed * (1 - share) / share)}" if 0 < share < 1 else "")
+        fields = "".join(f", {key} {value}" for key, value in self.fields.items()
+                         if str(value))
+        self.console.print(f"{self.description}: {self.done}/{self.total} ({100 * share:.0f}%)"
+                           f"{fields}, {_clock(elapsed)} elapsed{eta}", markup=False,
+                           highlight=False)
+
+    def close(self) -> None:
+        pass
+
+
+def _clock(seconds: float) -> str:
+    minutes, secs = divmod(int(seconds), 60)
+    hours, minutes = divmod(minutes, 60)
+    return f"{hours}:{minutes:02d}:{secs:02d}"

@@ -329,3 +329,36 @@ def test_library_code_draws_no_progress_of_its_own() -> None:
                 if "rich.progress" in names:
                     offenders.add(path.relative_to(REPO).as_posix())
     assert offenders - set(KNOWN_RICH_PROGRESS) == set(), "library code builds rich bars"
+
+
+def test_without_a_terminal_progress_is_written_as_plain_lines(tmp_path: Path,
+                                                               monkeypatch) -> None:
+    """A log file (nohup, CI) gets a line every interval and one at the end, not an empty
+    live display that prints only when the job is over."""
+    import io
+
+    from rich.console import Console
+
+    import cli.progress as cli_progress
+
+    out = io.StringIO()
+    console = Console(file=out, force_terminal=False, width=200)
+    monkeypatch.setattr(cli_progress, "LINE_INTERVAL_S", 0.0)  # every advance writes
+    summary = evaluate_request(EvaluationRequest(FAKE_POLICY, "mod", tasks="0", trials=3,
+                                                 out_dir=tmp_path, **FAKES),
+                               progress=cli_progress.rich_progress(cli_progress.evaluate_columns,
+                                                                   console))
+    lines = out.getvalue().splitlines()
+    assert len(lines) == summary.ran == 3
+    assert lines[0].startswith("episodes: 1/3 (33%), rate ") and "ETA" in lines[0]
+    assert lines[-1].startswith("episodes: 3/3 (100%)") and "ETA" not in lines[-1]
+    assert f"sr {100 * summary.success_rate:.1f}%" in lines[-1]
+
+    monkeypatch.setattr(cli_progress, "LINE_INTERVAL_S", 3600.0)  # only the end is written
+    out.truncate(0), out.seek(0)
+    bar = cli_progress.rich_progress(cli_progress.train_columns, console)()
+    bar.start(4, "train", loss="-", rate="")
+    for _ in range(4):
+        bar.advance(1, loss="0.1")
+    assert out.getvalue().splitlines() == [out.getvalue().splitlines()[-1]]
+    assert out.getvalue().startswith("train: 4/4 (100%), loss 0.1, 0:00:00 elapsed")
