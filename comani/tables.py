@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import pandas as pd
 
@@ -633,4 +634,34 @@ def failure_tables(episodes: pd.DataFrame, per_class: int = 3) -> list:
             reasons.add_row(r["failure"], str(r["count"]), escape(r["reason"]),
                             ", ".join(map(str, r["tasks"])))
         out += [classes, reasons]
+        instead = _instead_table(episodes[(episodes["run"] == run)
+                                          & (episodes["suite"] == suite)])
+        if instead is not None:
+            out.append(instead)
     return out
+
+
+def _instead_table(episodes: pd.DataFrame) -> Any:
+    """Which neighbouring instruction's goal the failed puts and sweeps met instead
+    (:mod:`comani.metrics.instead`), ID and OOD apart, with the commonest; None without any."""
+    from rich.markup import escape
+    from rich.table import Table
+
+    from comani.metrics.instead import instead_counts, instead_rows
+
+    rows = instead_rows(episodes)
+    if rows.empty:
+        return None
+    table = Table(title="what the failed puts and sweeps ended up doing instead",
+                  title_justify="left", caption_justify="left",
+                  caption="the final state judged by the goals of the instructions next to its "
+                          "own: the other modifier (same patient and target), the same modifier "
+                          "with another target, another patient brought there")
+    for name in ("met the goal of", "ID", "OOD", "commonest"):
+        table.add_column(name, justify="right" if name in ("ID", "OOD") else "left")
+    for _, r in instead_counts(rows).iterrows():
+        mine = rows[(rows["kind"] == r["kind"]) & (rows["met"] != "")]
+        common = (mine.groupby(["task", "met"]).size().sort_values(ascending=False).head(2))
+        shown = "; ".join(f"{task}: {met} x{n}" for (task, met), n in common.items())
+        table.add_row(r["kind"], str(r["id"]), str(r["ood"]), escape(shown))
+    return table

@@ -113,3 +113,58 @@ def test_comani_failures_counts_classes_by_split(tmp_path: Path,
     assert main(["failures", str(run)]) == 0
     out = capsys.readouterr().out
     assert "patient never moved" in out and "goal met by another action" in out
+
+
+def _bowl_on_the_stove(init_index: int) -> dict[str, Any]:
+    """A final world of Mod OOD 13's scene with the bowl resting on the stove's top (its
+    initial state otherwise), as a record stores it."""
+    from comani.sim.geometry_data import load_geometry
+    from comani.sim.scene_sets import load_scene_set
+    from comani.tasks import Entity
+
+    scene = load_scene_set("mod").state(init_index)
+    poses = {entity: pose.to_list() for entity, pose in scene.poses.items()}
+    boxes = load_geometry()
+    stove, bowl = scene.poses[Entity.STOVE], boxes[Entity.BOWL]
+    top = stove.pos[2] + boxes[Entity.STOVE].center[2] + boxes[Entity.STOVE].half_extents[2]
+    centre = stove.pos[:2] + boxes[Entity.STOVE].center[:2] - bowl.center[:2]
+    bottom = bowl.center[2] - bowl.half_extents[2]
+    poses["bowl"] = [*centre, top - bottom + 0.001, *scene.poses[Entity.BOWL].quat]
+    return {"step": 500, "poses": poses, "knob_angle": scene.knob_angle,
+            "eef": [0.0, 0.0, 1.2, 1.0, 0.0, 0.0, 0.0], "gripper_opening": 0.08,
+            "contacts": [["bowl", "stove"]], "pinched": []}
+
+
+def test_failures_say_which_neighbouring_instruction_a_failed_put_met_instead(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Told to put the bowl to the right of the stove (Mod OOD 13), it put it on the stove:
+    the other modifier's goal, the visual shortcut; an unmoved bowl meets no neighbour's."""
+    from cli.main import main
+    from comani.metrics.instead import NEITHER, OTHER_MODIFIER, instead_counts, instead_rows
+    from comani.sim.scene_sets import load_scene_set
+
+    ood_13 = get_task("mod", PaperIndex(Suite.MOD, 13))
+    scenes = load_scene_set("mod")
+    failed = _result(_subtask(False, MISS, True, "lifted", path=0.3, max_rise=0.1, carried=0.2))
+    records = []
+    for init in (0, 1):
+        records.append(EpisodeRecord.for_task(
+            ood_13, init, policy="toy", result={**failed, "final_world": _bowl_on_the_stove(init)},
+            config={"scenes": scenes.digest()}))
+    unmoved = _bowl_on_the_stove(2)
+    unmoved["poses"]["bowl"] = scenes.state(2).poses[ood_13.subtasks[0].patient].to_list()
+    unmoved["contacts"] = [["bowl", "table"]]
+    records.append(EpisodeRecord.for_task(ood_13, 2, policy="toy",
+                                          result={**failed, "final_world": unmoved},
+                                          config={"scenes": scenes.digest()}))
+    run = write_run(tmp_path / "run", records)
+    rows = instead_rows(load_runs([run]))
+    assert rows["kind"].tolist() == [OTHER_MODIFIER, OTHER_MODIFIER, NEITHER]
+    assert rows["met"].tolist()[:2] == ["put/on bowl → stove"] * 2
+    counts = instead_counts(rows).set_index("kind")
+    assert counts.loc[OTHER_MODIFIER, "ood"] == 2 and counts.loc[NEITHER, "ood"] == 1
+
+    assert main(["failures", str(run)]) == 0
+    out = " ".join(capsys.readouterr().out.split())
+    assert "what the failed puts and sweeps ended up doing instead" in out
+    assert "put/right bowl → stove: put/on bowl → stove x2" in out

@@ -169,6 +169,18 @@ def test_geometry_boxes_are_plausible(env):
         assert np.all(box.half_extents > 0.003), entity
 
 
+def test_the_packaged_geometry_is_the_simulators(env):
+    """comani/data/geometry.json judges recorded states without the simulator: it must be the
+    boxes the evaluator judged with (``python -m comani.sim.geometry_data`` rewrites it)."""
+    from comani.sim.geometry_data import load_geometry
+
+    packaged = load_geometry()
+    assert set(packaged) == set(env.geometry)
+    for entity, box in env.geometry.items():
+        np.testing.assert_allclose(packaged[entity].center, box.center, atol=1e-12)
+        np.testing.assert_allclose(packaged[entity].half_extents, box.half_extents, atol=1e-12)
+
+
 def test_reset_refuses_a_task_of_another_suite(env):
     with pytest.raises(ValueError, match="make_env"):
         env.reset(suite_tasks("act")[0], 0)

@@ -133,6 +133,8 @@ def parse_record(raw: Any, where: str) -> dict[str, Any]:
         "failure": failure,
         "failure_reason": failure_reason,
         "steps": result.get("steps"),
+        # where things ended (comani.metrics.instead re-judges it by neighbouring goals)
+        "final_world": result.get("final_world"),
         "wall_time": result.get("wall_time"),
         "source": where,
     }
