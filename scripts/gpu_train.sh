@@ -10,6 +10,12 @@
 #       datasets/mod-id.pack.hdf5 and checks that pack <= 48 MiB and that the tree that
 #       travels (tracked + untracked files + the pack) stays under the 64 MiB carry limit.
 #
+#   here, just before and after the device call:  bash scripts/gpu_train.sh slim / unslim
+#       The 64 MiB that travel are every tracked and unignored file plus the carry; the
+#       committed results and shipped weights (about 40 MiB and growing, which the GPU does
+#       not read) leave git's index for the call and are ignored (the files stay where they
+#       are); `unslim` puts them back exactly. Commit nothing in between.
+#
 #   on the GPU:  device run, command "bash scripts/gpu_train.sh gpu",
 #                carry ["datasets/mod-id.pack.hdf5"], timeout_s 540
 #       (a) steps/s at paper size, batch 64, bf16 autocast (float32 beside it), synthetic windows;
@@ -28,6 +34,17 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PACK=${PACK:-datasets/mod-id.pack.hdf5}
+#: What the GPU does not read and `slim` keeps from travelling (folders, from the root).
+SLIM=(results policies/graphpoint/checkpoints "policies/baselines/*/checkpoints")
+SLIM_FILES=("${SLIM[@]/%//*}")  # as git pathspecs: every file below them
+SLIM_BEGIN="# scripts/gpu_train.sh slim: begin"
+SLIM_END="# scripts/gpu_train.sh slim: end"
+
+# MiB of what would travel: tracked and untracked unignored files
+carried_mib() {
+    git ls-files -z --cached --others --exclude-standard \
+        | python3 -c "import os, sys; print(f'{sum(os.path.getsize(f) for f in sys.stdin.read().split(chr(0)) if f and os.path.isfile(f)) / 2 ** 20:.1f}')"
+}
 
 case "${1:-}" in
 prepare)
@@ -35,19 +52,32 @@ prepare)
     shift
     .venv/bin/comani dataset pack "$@" --out "$PACK" --split train --precision float16 \
         --text-encoder minilm --exclude-ood-anywhere
-    .venv/bin/python - "$PACK" <<'EOF'
-import subprocess, sys
+    bash "$0" slim >/dev/null
+    slimmed=$(carried_mib)
+    bash "$0" unslim >/dev/null
+    .venv/bin/python - "$PACK" "$slimmed" <<'EOF'
+import sys
 from pathlib import Path
-pack = Path(sys.argv[1])
-files = subprocess.run(["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"],
-                       capture_output=True, check=True).stdout.split(b"\0")
-tree = sum(Path(f.decode()).stat().st_size for f in files if f and Path(f.decode()).is_file())
-mib = 2 ** 20
-print(f"pack {pack.stat().st_size / mib:.1f} MiB (budget 48), tree {tree / mib:.1f} MiB, "
-      f"together {(tree + pack.stat().st_size) / mib:.1f} MiB (carry limit 64)")
-if pack.stat().st_size > 48 * mib or tree + pack.stat().st_size > 64 * mib:
+pack, tree = Path(sys.argv[1]).stat().st_size / 2 ** 20, float(sys.argv[2])
+print(f"pack {pack:.1f} MiB (budget 48), tree after `slim` {tree:.1f} MiB, together "
+      f"{tree + pack:.1f} MiB (carry limit 64)")
+if pack > 48 or tree + pack > 64:
     sys.exit("too large to carry: pack fewer demos (--split) or move large untracked files")
 EOF
+    ;;
+slim)
+    exclude=$(git rev-parse --git-path info/exclude)
+    if grep -qxF "$SLIM_BEGIN" "$exclude" 2>/dev/null; then echo "already slim"; exit 0; fi
+    before=$(carried_mib)
+    git rm -r -q --cached --ignore-unmatch -- "${SLIM_FILES[@]}"
+    { echo "$SLIM_BEGIN"; printf '/%s/\n' "${SLIM[@]}"; echo "$SLIM_END"; } >> "$exclude"
+    echo "slim: $before MiB -> $(carried_mib) MiB travel; after the device call: bash scripts/gpu_train.sh unslim"
+    ;;
+unslim)
+    exclude=$(git rev-parse --git-path info/exclude)
+    git reset -q -- "${SLIM_FILES[@]}"
+    sed -i "\|^$SLIM_BEGIN\$|,\|^$SLIM_END\$|d" "$exclude"
+    echo "unslim: $(carried_mib) MiB tracked and unignored again"
     ;;
 gpu)
     : "${OUT:?run this on the device machine (it sets OUT)}"
@@ -75,7 +105,7 @@ gpu)
     } 2>&1 | tee "$LOG"
     ;;
 *)
-    echo "usage: bash scripts/gpu_train.sh prepare DATASET.hdf5 | gpu" >&2
+    echo "usage: bash scripts/gpu_train.sh prepare DATASET.hdf5 | slim | gpu | unslim" >&2
     exit 2
     ;;
 esac
