@@ -346,7 +346,15 @@ def test_checkpoints_are_stored_relative_to_the_checkout_and_identified_by_hash(
 
 
 def _committed_runs() -> list[Path]:
-    return sorted(p for p in (REPO / "results" / "runs").glob("*") if (p / RUN_FILE).exists())
+    """The run directories git tracks under results/runs (all of them outside a git checkout):
+    a run still being evaluated there is not committed yet."""
+    runs = sorted(p for p in (REPO / "results" / "runs").glob("*") if (p / RUN_FILE).exists())
+    listed = subprocess.run(["git", "ls-files", "results/runs"], cwd=REPO, capture_output=True,
+                            text=True)
+    if listed.returncode != 0:
+        return runs
+    tracked = set(listed.stdout.split())
+    return [run for run in runs if f"results/runs/{run.name}/{RUN_FILE}" in tracked]
 
 
 def test_committed_runs_store_no_absolute_paths_and_still_load() -> None:
