@@ -7,6 +7,7 @@ last one closes (generation draws one row per task).
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -116,27 +117,22 @@ class _RichBar(ProgressBar):
 class _LineBar(ProgressBar):
     """A bar as occasional plain lines: done/total, its display fields, elapsed and ETA."""
 
-    def __init__(self, console: Any, interval_s: float | None = None) -> None:
-        self.console, self.interval_s = console, interval_s
+    def __init__(self, console: Any) -> None:
+        self.console = console
         self.total, self.done, self.description, self.fields = 0, 0, "", {}
         self.started = self.last_line = 0.0
 
     def start(self, total: int, description: str, *, completed: int = 0,
               **fields: Any) -> None:
-        import time
-
         self.total, self.done, self.fields = total, completed, dict(fields)
         self.description = description
         self.started = self.last_line = time.monotonic()
 
     def advance(self, n: int = 1, **fields: Any) -> None:
-        import time
-
         self.done += n
         self.fields.update(fields)
         now = time.monotonic()
-        interval = LINE_INTERVAL_S if self.interval_s is None else self.interval_s
-        if (n and self.done >= self.total) or now - self.last_line >= interval:
+        if (n and self.done >= self.total) or now - self.last_line >= LINE_INTERVAL_S:
             self.last_line = now
             self._write(now)
 

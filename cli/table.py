@@ -165,11 +165,13 @@ def _print_comparisons(console, episodes, metric: str | None) -> None:
             pair = part[part["run"].isin([runs[0], other])]
             for note in tables.differing_settings(pair):
                 console.print(f"[yellow]{Suite(suite_name).title}: {escape(note)}[/yellow]")
-            # all tasks, then ID and OOD apart: the benchmark's question is the OOD drop
-            splits = [("", pair)] + [(f" {split.upper()}", pair[pair["split"] == split])
-                                     for split in ("id", "ood")
-                                     if pair["split"].eq(split).any()]
-            for group, episodes_of in (splits if len(splits) > 2 else splits[:1]):
+            # all tasks, then (when both are there) ID and OOD apart: the benchmark's question
+            # is the OOD drop
+            groups = [("", pair)]
+            if {"id", "ood"} <= set(pair["split"]):
+                groups += [(f" {split.upper()}", pair[pair["split"] == split])
+                           for split in ("id", "ood")]
+            for group, episodes_of in groups:
                 try:
                     result = metrics.paired_comparison(episodes_of[episodes_of["run"] == runs[0]],
                                                        episodes_of[episodes_of["run"] == other],

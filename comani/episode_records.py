@@ -194,6 +194,7 @@ class EpisodeRecord:
         values.setdefault("result", None)  # an error record may leave it out
         return cls(**values, extra={k: v for k, v in raw.items() if k not in known})
 
+
 def shortfall(trained_on: Any) -> str | None:
     """Why a record's model counts as under-trained, from ``trained_on["training"]``
     (comani.provenance.training_length): its last run stopped before its planned steps, or
@@ -210,7 +211,6 @@ def shortfall(trained_on: Any) -> str | None:
         return (f"trained {steps:,} steps, {training.get('config') or 'its config'}'s recipe "
                 f"is {recipe_steps:,}")
     return None
-
 
 
 def _need(mapping: Any, keys: Iterable[str], what: str, where: str) -> None:

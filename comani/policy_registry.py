@@ -53,8 +53,9 @@ TRAINERS: dict[str, str] = {
 #: even when the user did not say.
 DEFAULT_CHECKPOINTS: dict[str, str] = {
     "graphpoint": "policies.graphpoint:default_checkpoint",
-    **{name: f"policies.baselines.{name}:default_checkpoint"
-       for name in ("dp3", "point_policy", "act", "diffusion_policy", "point_bridge", "cbf")},
+    # every baseline package answers from its spec (the model shipped for the suite, if any)
+    **{name: target.replace(":make_policy", ":default_checkpoint")
+       for name, target in POLICIES.items() if target.startswith("policies.baselines.")},
 }
 
 #: Registered policies that learn nothing (their records say "none", not "unknown").

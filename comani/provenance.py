@@ -13,6 +13,7 @@ method packages.
 
 from __future__ import annotations
 
+import functools
 import json
 from collections.abc import Iterable, Mapping
 from pathlib import Path
@@ -100,14 +101,30 @@ def _checkpoint_file(checkpoint: str | Path | None) -> Path | None:
     return path if path is not None and path.is_file() else None
 
 
+#: What a checkpoint holds besides the metadata the benchmark reads: not kept in memory.
+_WEIGHTS_AND_STATE = frozenset({"model", "optimizer", "scheduler", "torch_rng", "cuda_rng",
+                                "extra"})
+
+
 def _checkpoint_state(path: Path) -> dict[str, Any] | None:
+    """The checkpoint's metadata (provenance, steps, lineage, recipe), read-only: the callers
+    asking about one file share it."""
+    stat = path.stat()
+    return _load_metadata(str(path), stat.st_mtime_ns, stat.st_size)
+
+
+@functools.lru_cache(maxsize=4)
+def _load_metadata(path: str, mtime_ns: int, size: int) -> dict[str, Any] | None:
+    """One read per file version: the guard asks for its provenance and its training length."""
     try:
         import torch
 
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception:  # not a torch checkpoint (a plugin's own format): nothing to read
         return None
-    return state if isinstance(state, dict) else None
+    if not isinstance(state, dict):
+        return None
+    return {key: value for key, value in state.items() if key not in _WEIGHTS_AND_STATE}
 
 
 def training_length(checkpoint: str | Path | None) -> dict[str, Any] | None:

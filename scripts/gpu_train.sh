@@ -52,9 +52,13 @@ prepare)
     shift
     .venv/bin/comani dataset pack "$@" --out "$PACK" --split train --precision float16 \
         --text-encoder minilm --exclude-ood-anywhere
-    bash "$0" slim >/dev/null
-    slimmed=$(carried_mib)
-    bash "$0" unslim >/dev/null
+    if grep -qxF "$SLIM_BEGIN" "$(git rev-parse --git-path info/exclude)" 2>/dev/null; then
+        slimmed=$(carried_mib)  # already slim: measure, and leave it so
+    else
+        bash "$0" slim >/dev/null
+        slimmed=$(carried_mib)
+        bash "$0" unslim >/dev/null
+    fi
     .venv/bin/python - "$PACK" "$slimmed" <<'EOF'
 import sys
 from pathlib import Path

@@ -82,19 +82,28 @@ def instead_rows(episodes: pd.DataFrame) -> pd.DataFrame:
         return pd.DataFrame(columns=columns)
     failed = episodes[~episodes["success"].astype(bool) & episodes["error"].isna()
                       & episodes["final_world"].notna()]
+    shipped: dict[Suite, tuple[Any, str] | None] = {}  # each suite's scene set and its digest
+
+    def initial_poses(suite: Suite, scenes: Any, init_index: int) -> Mapping[Entity, Any] | None:
+        """The run's initial state, when it started from the shipped scene set."""
+        if suite not in shipped:
+            try:
+                found = load_scene_set(suite)
+                shipped[suite] = (found, found.digest())
+            except SceneFileError:
+                shipped[suite] = None
+        known = shipped[suite]
+        if known is None or scenes != known[1] or not 0 <= init_index < len(known[0]):
+            return None
+        return known[0].state(init_index).poses
+
     rows = []
     for _, episode in failed.iterrows():
-        task = get_task(Suite(episode["suite"]), CodeId(Suite(episode["suite"]),
-                                                        int(episode["code_id"])))
-        if task.is_sequence or not neighbours(task.subtasks[0]):
+        suite = Suite(episode["suite"])
+        task = get_task(suite, CodeId(suite, int(episode["code_id"])))
+        if task.is_sequence or task.subtasks[0].target is None:  # a rotate has no neighbours
             continue
-        initial = None
-        try:  # the run's initial state, when it started from the shipped scene set
-            scenes = load_scene_set(task.suite)
-            if episode.get("scenes") == scenes.digest():
-                initial = scenes.state(int(episode["init_index"])).poses
-        except (SceneFileError, IndexError):
-            pass
+        initial = initial_poses(suite, episode.get("scenes"), int(episode["init_index"]))
         met = achieved_instead(task.subtasks[0], episode["final_world"], initial)
         kinds = {kind for kind, _ in met}
         rows.append({"run": episode["run"], "suite": task.suite.value,
