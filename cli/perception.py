@@ -69,6 +69,14 @@ def perception(
             "far; otherwise its last fuller set moves with it (0: any 16+ pixels redraw).",
         ),
     ] = 0.0,
+    mesh_tolerance: Annotated[
+        float,
+        typer.Option(
+            "--mesh-tolerance",
+            help="Millimetres: draw depth and masks from meshes decimated within this "
+            "(--perception decimate:mm=X; 0: the full meshes).",
+        ),
+    ] = 0.0,
     out: Annotated[
         Path | None, typer.Option("--out", "-o", help="Also write the report as JSON.")
     ] = None,
@@ -99,6 +107,8 @@ def perception(
         raise CoManiValueError(f"--sampling {sampling!r}: choose one of {', '.join(SAMPLINGS)}")
     if not 0.0 <= refresh_share <= 1.0:
         raise CoManiValueError(f"--refresh-share {refresh_share}: give a share in [0, 1]")
+    if not 0.0 <= mesh_tolerance <= 10.0:
+        raise CoManiValueError(f"--mesh-tolerance {mesh_tolerance}: give millimetres in [0, 10]")
     if point_mode not in POINT_MODES:
         raise CoManiValueError(
             f"--point-mode {point_mode!r}: choose one of {', '.join(POINT_MODES)}")
@@ -112,7 +122,8 @@ def perception(
         report = build_report(env, chosen, scenes, settings, reset_scenes=reset_scenes,
                               on_episode=lambda line: console.print(f"[dim]{line}[/]"),
                               sampling=sampling, point_mode=point_mode,
-                              refresh_share=refresh_share)
+                              refresh_share=refresh_share,
+                              mesh_tolerance=mesh_tolerance / 1000)
     _print_report(console, report)
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -127,6 +138,8 @@ def _print_report(console, report) -> None:
 
     cases = ("seen", "tracked", "box") + (("track",) if report.point_mode == "track" else ())
     share = f", refresh share {report.refresh_share:g}" if report.refresh_share else ""
+    if report.mesh_tolerance:
+        share += f", meshes decimated within {1000 * report.mesh_tolerance:g} mm"
     table = Table(title=f"perception, {report.suite}: {report.episodes} expert episodes, "
                   f"{report.point_mode} points{share}", title_justify="left")
     for column in ("camera", "role", "phase", "frames", "visible", "px (median)", "0 px",

@@ -559,7 +559,7 @@ def test_datasets_are_perceived_exactly_as_the_evaluator_perceives(env, point_mo
     ("noisy:erode=1,dropout=0.2,jitter=0.005", "noisy:erode=1,dropout=0.2,jitter=0.005"),
     ("noisy:jitter=0.005,erode=1,dropout=0.2", "noisy:erode=1,dropout=0.2,jitter=0.005"),
     ("delay:steps=5", "delay:steps=5"), ("front", "front"), ("front+wrist", "front+wrist"),
-    ("refresh:share=0.50", "refresh:share=0.5"),
+    ("refresh:share=0.50", "refresh:share=0.5"), ("decimate:mm=1.0", "decimate:mm=1"),
 ])
 def test_perception_specs_parse_to_one_canonical_name(text, name):
     from comani.sim.perception_spec import parse_perception
@@ -570,7 +570,8 @@ def test_perception_specs_parse_to_one_canonical_name(text, name):
 @pytest.mark.parametrize("text", ["noisy", "noisy:erode=x", "noisy:blur=2", "blurry:erode=1",
                                   "delay:steps=0", "delay:steps=30", "fisheye", "front+",
                                   "noisy:dropout=1.5", "refresh:share=0", "refresh:share=1.5",
-                                  "refresh:steps=2"])
+                                  "refresh:steps=2", "decimate:mm=0", "decimate:mm=20",
+                                  "decimate:share=1"])
 def test_bad_perception_specs_name_the_valid_forms(text):
     from comani.sim.perception_spec import PerceptionSpecError, parse_perception
 
@@ -592,6 +593,8 @@ def test_a_spec_builds_the_perception_it_names():
     assert build("front+wrist").views == ("front", "wrist")
     assert build("refresh:share=0.5").refresh_share == 0.5
     assert build("oracle").refresh_share == 0.0
+    assert build("decimate:mm=1").mesh_tolerance == pytest.approx(0.001)
+    assert build("oracle").mesh_tolerance == 0.0
 
 
 def test_evaluate_rejects_a_bad_perception_spec_in_one_line(capsys, tmp_path):

@@ -61,9 +61,10 @@ def object_xml(entity: Entity) -> Path:
     return path
 
 
-def _cache_dir() -> Path:
+def cache_dir(kind: str) -> Path:
+    """``~/.cache/comani/<kind>`` (or under ``$XDG_CACHE_HOME``), made on first use."""
     base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
-    path = base / "comani" / "textures"
+    path = base / "comani" / kind
     path.mkdir(parents=True, exist_ok=True)
     return path
 
@@ -74,7 +75,7 @@ def downscaled_texture(path: str, size: int = TEXTURE_SIZE) -> str:
 
     source = Path(path)
     digest = hashlib.sha1(f"{source.resolve()}:{size}".encode()).hexdigest()[:16]
-    target = _cache_dir() / f"{source.stem}-{digest}-{size}.png"
+    target = cache_dir("textures") / f"{source.stem}-{digest}-{size}.png"
     if target.exists():
         return str(target)
     image = cv2.imread(str(source), cv2.IMREAD_UNCHANGED)

@@ -194,7 +194,8 @@ class FrameSource(Protocol):
 
     def render(self, images: frozenset[str], width: int | None = None,
                height: int | None = None, camera: str = DEFAULT_CAMERA) -> RenderedFrame:
-        """The requested images of one camera at the current state."""
+        """The requested images of one camera at the current state (perception also passes
+        ``mesh_tolerance=`` when its own is set; see :meth:`Cameras.render`)."""
 
 
 class Cameras:
@@ -210,7 +211,8 @@ class Cameras:
         #: Per geom: the owner id its pixels are labelled with (``ModelIndex.geom_owner``).
         self.geom_owner = geom_owner
         self.image_size = int(image_size)
-        self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+        self._renderers: dict[tuple[int, int, float], mujoco.Renderer] = {}
+        self._decimated: dict[float, mujoco.MjModel] = {}  # tolerance -> render-only model
 
     def camera_model(self, width: int | None = None, height: int | None = None,
                      camera: str = DEFAULT_CAMERA) -> CameraModel:
@@ -234,27 +236,40 @@ class Cameras:
         extrinsics[:3, 3] = self.data.cam_xpos[cam]
         return CameraModel(intrinsics, extrinsics, width, height)
 
-    def renderer(self, width: int | None = None, height: int | None = None) -> mujoco.Renderer:
-        """The cached offscreen renderer for this image size."""
+    def renderer(self, width: int | None = None, height: int | None = None,
+                 mesh_tolerance: float = 0.0) -> mujoco.Renderer:
+        """The cached offscreen renderer for this image size; with ``mesh_tolerance`` > 0 (m),
+        one whose meshes are decimated within it (:mod:`comani.sim.render_meshes`)."""
         size = (int(height or self.image_size), int(width or self.image_size))
         if max(size) > MAX_RENDER_SIZE or min(size) < 1:
             raise CoManiValueError(
                 f"image size {size[1]}x{size[0]} is outside 1..{MAX_RENDER_SIZE} pixels (the "
                 "offscreen buffer is sized in comani.sim.robosuite_model.MAX_RENDER_SIZE)"
             )
-        if size not in self._renderers:
-            self._renderers[size] = mujoco.Renderer(self.model, height=size[0], width=size[1])
+        key = (*size, float(mesh_tolerance))
+        if key not in self._renderers:
+            model = self.model
+            if mesh_tolerance > 0:
+                if mesh_tolerance not in self._decimated:
+                    from comani.sim.render_meshes import decimated_model
+
+                    self._decimated[mesh_tolerance] = decimated_model(model, mesh_tolerance)
+                model = self._decimated[mesh_tolerance]
+            self._renderers[key] = mujoco.Renderer(model, height=size[0], width=size[1])
             if len(self._renderers) == 1:
                 # registered after mujoco's EGL/OSMesa exit hook, so it runs before it: a
                 # renderer freed after the GL display is gone prints errors at exit
                 atexit.register(self.close)
-        return self._renderers[size]
+        return self._renderers[key]
 
     def render(self, images: frozenset[str], width: int | None = None,
                height: int | None = None, camera: str = DEFAULT_CAMERA, *,
-               fewest_draws: bool = False) -> RenderedFrame:
+               fewest_draws: bool = False, mesh_tolerance: float = 0.0) -> RenderedFrame:
         """Render the requested images (``rgb``, ``depth``, ``segmentation``) from one scene
         update of the model camera ``camera`` (:data:`CAMERA_ALIASES` maps the short names).
+
+        ``mesh_tolerance`` > 0 (metres) draws depth and segmentation without RGB from meshes
+        decimated within it (faster, nearly the same images; an RGB request ignores it).
 
         ``fewest_draws`` (``comani dataset add-obs``) gives the same arrays with less work: depth
         read from the RGB draw where that is exact (:func:`transparent_geoms_hidden`), and no
@@ -269,7 +284,8 @@ class Cameras:
         frame = RenderedFrame(model)
         if not images:
             return frame
-        renderer = self.renderer(model.width, model.height)
+        decimated = mesh_tolerance if "rgb" not in images else 0.0
+        renderer = self.renderer(model.width, model.height, decimated)
         renderer.update_scene(self.data, camera=camera, scene_option=_OPTION)
         far = self.model.stat.extent * self.model.vis.map.zfar
         depth_only = fewest_draws and "segmentation" not in images

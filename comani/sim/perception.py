@@ -245,6 +245,9 @@ class Perception:
     sampling: str = "area"
     #: Entity points reach the policy this many control steps late (see :meth:`capture`).
     delay_steps: int = 0
+    #: > 0: depth and masks are drawn from meshes decimated within this many metres
+    #: (:mod:`comani.sim.render_meshes`: faster, nearly the same points).
+    mesh_tolerance: float = 0.0
     #: Which case each entity was in at its last observation (see the module docstring).
     status: dict[str, str] = field(default_factory=dict)
     #: mode "track": per entity, which of its persistent points a view sees now.
@@ -263,6 +266,8 @@ class Perception:
             raise ValueError("perception needs at least one view")
         if not 0.0 <= self.refresh_share <= 1.0:
             raise ValueError(f"refresh_share {self.refresh_share} is not in [0, 1]")
+        if self.mesh_tolerance < 0:
+            raise ValueError(f"mesh_tolerance {self.mesh_tolerance} is negative")
 
     def reset(self) -> None:
         self._tracks.clear()
@@ -414,7 +419,13 @@ class Perception:
         needs = frozenset({"depth"}) | frozenset(self.locator.needs)
         reusable = all(getattr(reference, image) is not None for image in needs)
         return [reference if reusable and view == DEFAULT_CAMERA
-                else cameras.render(needs, camera=view) for view in self._model_views()]
+                else self._render(cameras, needs, view) for view in self._model_views()]
+
+    def _render(self, cameras: FrameSource, images: frozenset[str], view: str
+                ) -> RenderedFrame:
+        if self.mesh_tolerance:
+            return cameras.render(images, camera=view, mesh_tolerance=self.mesh_tolerance)
+        return cameras.render(images, camera=view)
 
     def capture(self, cameras: FrameSource, world: WorldState,
                 geometry: Mapping[Entity, EntityGeometry], subtask: Subtask | None) -> None:
@@ -436,7 +447,7 @@ class Perception:
             images |= {"depth"} | set(self.locator.needs)
         elif "scene_points" in keys:
             images |= {"depth"}
-        frame = cameras.render(frozenset(images), camera=DEFAULT_CAMERA)
+        frame = self._render(cameras, frozenset(images), DEFAULT_CAMERA)
         rng = self.step_rng(world.step)
         out: dict[str, Any] = {}
         for key in keys & _IMAGE_KEYS:
@@ -486,4 +497,5 @@ def perception_from_spec(spec: PerceptionSpec, **kwargs: Any) -> Perception:
     return Perception(locator=NoisyOracleLocator(spec.erode_px),
                       noise=PointNoise(spec.dropout, spec.jitter_std),
                       views=spec.views or DEFAULT_VIEWS, delay_steps=spec.delay_steps,
-                      refresh_share=spec.refresh_share, **kwargs)
+                      refresh_share=spec.refresh_share,
+                      mesh_tolerance=spec.mesh_tolerance_mm / 1000, **kwargs)

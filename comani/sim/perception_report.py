@@ -67,6 +67,8 @@ class PerceptionReport:
     point_mode: str = "sample"
     #: Perception's ``refresh_share`` (0: redraw from any well-seen frame).
     refresh_share: float = 0.0
+    #: Perception's ``mesh_tolerance`` in metres (0: the full meshes are drawn).
+    mesh_tolerance: float = 0.0
     episodes: int = 0
     #: (setting, role, phase) -> frames
     frames: dict[tuple[str, str, str], list[FrameStats]] = field(
@@ -134,6 +136,7 @@ class PerceptionReport:
     def to_dict(self) -> dict[str, Any]:
         return {"suite": self.suite, "settings": list(self.settings),
                 "point_mode": self.point_mode, "refresh_share": self.refresh_share,
+                "mesh_tolerance_mm": 1000 * self.mesh_tolerance,
                 "episodes": self.episodes, "rows": self.rows(), "summary": self.summary(),
                 "targets": {"grasp_std_mm": 1000 * GRASP_STD_TARGET,
                             "min_distinct": DISTINCT_TARGET}}
@@ -164,11 +167,13 @@ def _robot_geoms(env: Any) -> np.ndarray:
     return np.flatnonzero(np.isin(owners, [OWNER_ID["gripper"], OWNER_ID.get("robot", -1)]))
 
 
-def render_views(env: Any, views: Sequence[str]) -> tuple[dict[str, RenderedFrame],
-                                                          dict[str, RenderedFrame]]:
-    """Each view's depth + segmentation, with the robot and without it (for the visible share)."""
+def render_views(env: Any, views: Sequence[str], mesh_tolerance: float = 0.0
+                 ) -> tuple[dict[str, RenderedFrame], dict[str, RenderedFrame]]:
+    """Each view's depth + segmentation, with the robot and without it (for the visible share;
+    always from the full meshes, whose model the robot is hidden in)."""
     images = frozenset({"depth", "segmentation"})
-    frames = {v: env.cameras.render(images, camera=v) for v in views}
+    frames = {v: env.cameras.render(images, camera=v, mesh_tolerance=mesh_tolerance)
+              for v in views}
     robot = _robot_geoms(env)
     groups = env.model.geom_group[robot].copy()
     env.model.geom_group[robot] = 0  # group 0 is hidden in renders
@@ -193,7 +198,7 @@ class ReportBuilder:
 
     def __init__(self, env: Any, suite: str, settings: Sequence[str],
                  sampling: str = "area", point_mode: str = "sample",
-                 refresh_share: float = 0.0) -> None:
+                 refresh_share: float = 0.0, mesh_tolerance: float = 0.0) -> None:
         self.env = env
         self.settings = tuple(settings)
         self.views = tuple(dict.fromkeys(v for s in self.settings for v in s.split("+")))
@@ -201,9 +206,11 @@ class ReportBuilder:
         if unknown:
             raise CoManiValueError(f"--cameras: unknown camera {unknown[0]!r}; choose from "
                                    f"{', '.join(sorted(CAMERA_ALIASES))} or a model camera name")
-        self.report = PerceptionReport(suite, self.settings, point_mode, refresh_share)
+        self.report = PerceptionReport(suite, self.settings, point_mode, refresh_share,
+                                       mesh_tolerance)
         self.perceptions = {s: Perception(views=tuple(s.split("+")), sampling=sampling,
-                                          mode=point_mode, refresh_share=refresh_share)
+                                          mode=point_mode, refresh_share=refresh_share,
+                                          mesh_tolerance=mesh_tolerance)
                             for s in self.settings}
 
     def start_episode(self, task: Task, seed: Sequence[int]) -> None:
@@ -215,7 +222,7 @@ class ReportBuilder:
         """Perceive the env's current state under every setting; returns world centroids of
         the patient's points per setting."""
         env = self.env
-        frames, bare = render_views(env, self.views)
+        frames, bare = render_views(env, self.views, self.report.mesh_tolerance)
         reference = env.cameras.camera_model()
         world_state = env.world_state()
         subtask = task.subtasks[0]
@@ -276,14 +283,15 @@ def build_report(env: Any, tasks: Sequence[Task], scenes: int, settings: Sequenc
                  reset_scenes: int | None = None,
                  on_episode: Callable[[str], None] | None = None,
                  sampling: str = "area", point_mode: str = "sample",
-                 refresh_share: float = 0.0) -> PerceptionReport:
+                 refresh_share: float = 0.0, mesh_tolerance: float = 0.0
+                 ) -> PerceptionReport:
     """Run the experts on ``scenes`` initial states of each task and perceive their episodes
     at the evaluator's cadence; the reset phase covers ``reset_scenes`` states (default all).
     ``point_mode`` "track" measures the persistent points point-tracking policies get."""
     from comani.datagen.source_demos import run_expert
 
     builder = ReportBuilder(env, tasks[0].suite.value, settings, sampling, point_mode,
-                            refresh_share)
+                            refresh_share, mesh_tolerance)
     report = builder.report
     available = len(env.scene_set)
     for task in tasks:

@@ -9,6 +9,8 @@ Forms (``comani evaluate --perception``, ``comani sweep --settings``)::
     refresh:share=0.5                        redraw an entity's points only from a view showing
                                              half its best pixel count (else its last fuller
                                              set moves with it; docs/sim.md)
+    decimate:mm=1                            depth and masks drawn from meshes decimated
+                                             within 1 mm (faster; comani.sim.render_meshes)
     front | wrist | shoulder | front+wrist   these views only (fused when several)
 
 The canonical string (:attr:`PerceptionSpec.name`) is part of a run's identity and of every
@@ -45,9 +47,10 @@ _KINDS: dict[str, dict[str, type]] = {
     "noisy": {"erode": int, "dropout": float, "jitter": float},
     "delay": {"steps": int},
     "refresh": {"share": float},
+    "decimate": {"mm": float},
 }
 VALID_FORMS = ("oracle, noisy:erode=2, noisy:erode=1,dropout=0.2,jitter=0.005, delay:steps=5, "
-               "refresh:share=0.5, "
+               "refresh:share=0.5, decimate:mm=1, "
                "or cameras such as front, wrist, shoulder, front+wrist")
 
 
@@ -65,6 +68,7 @@ class PerceptionSpec:
     jitter_std: float = 0.0
     delay_steps: int = 0
     refresh_share: float = 0.0
+    mesh_tolerance_mm: float = 0.0
 
     @property
     def name(self) -> str:
@@ -75,6 +79,8 @@ class PerceptionSpec:
             return f"delay:steps={self.delay_steps}"
         if self.refresh_share:
             return f"refresh:share={self.refresh_share:g}"
+        if self.mesh_tolerance_mm:
+            return f"decimate:mm={self.mesh_tolerance_mm:g}"
         parts = [f"erode={self.erode_px}"] if self.erode_px else []
         if self.dropout:
             parts.append(f"dropout={self.dropout:g}")
@@ -122,6 +128,10 @@ def parse_perception(text: str | None) -> PerceptionSpec:
         if not 0 < values["share"] <= 1:
             raise _error(text, "share must be in (0, 1]")
         return PerceptionSpec(refresh_share=values["share"])
+    if kind == "decimate":
+        if not 0 < values["mm"] <= 10:
+            raise _error(text, "mm must be in (0, 10]")
+        return PerceptionSpec(mesh_tolerance_mm=values["mm"])
     if values.get("erode", 0) < 0 or not 0 <= values.get("dropout", 0) < 1 \
             or values.get("jitter", 0) < 0:
         raise _error(text, "erode >= 0, 0 <= dropout < 1 and jitter >= 0 (metres)")
