@@ -177,8 +177,8 @@ def time_pipeline(env: Any, policy: Any, calls: int) -> dict[str, float]:
 
 
 def time_episodes(suite: str, policy: str, checkpoint: str | None, variant: str | None,
-                  episodes: int, max_steps: int | None, fake: bool, envs_per_worker: int = 1
-                  ) -> dict[str, float]:
+                  episodes: int, max_steps: int | None, fake: bool, envs_per_worker: int = 1,
+                  perception: str | None = None) -> dict[str, float]:
     """Episodes/min through the evaluation runner itself (records, checkers and all).
 
     ``episodes_per_min`` divides by the episodes' own wall times (one env: they do not
@@ -197,7 +197,7 @@ def time_episodes(suite: str, policy: str, checkpoint: str | None, variant: str 
             policy, suite, tasks="0", trials=episodes, out_dir=out_dir, checkpoint=checkpoint,
             variant=variant, max_steps=max_steps, env_factory=fakes.make_env if fake else None,
             episode_fn=(fakes.run_episode if envs_per_worker == 1 else fakes.play_episode)
-            if fake else None, envs_per_worker=envs_per_worker)
+            if fake else None, envs_per_worker=envs_per_worker, perception=perception)
         summary = evaluate_request(request, progress=NoProgress)
         total = time.perf_counter() - start
         records = read_episodes(Path(out_dir) / EPISODES_FILE)
@@ -234,9 +234,11 @@ def time_batched(suite: str, policy: str, checkpoint: str | None, variant: str |
 def run_bench(suite: str = "mod", policy: str = "scripted", checkpoint: str | None = None,
               variant: str | None = None, episodes: int = 2, steps: int = 200, calls: int = 50,
               max_steps: int | None = None, fake: bool = False,
-              envs_per_worker: Sequence[int] = ()) -> dict[str, Any]:
-    """All three measurements (and, for ``envs_per_worker``, batched episodes/min at each N);
-    returns the JSON-able result."""
+              envs_per_worker: Sequence[int] = (), perception: str | None = None
+              ) -> dict[str, Any]:
+    """All three measurements (and, for ``envs_per_worker``, batched episodes/min at each N),
+    the env perceiving as the ``--perception`` spec says; returns the JSON-able result."""
+    from comani.sim.perception_spec import parse_perception
     from policies.registry import make_policy
 
     if fake:
@@ -244,6 +246,12 @@ def run_bench(suite: str = "mod", policy: str = "scripted", checkpoint: str | No
     else:
         from comani.sim import make_env
 
+    spec = parse_perception(perception)
+    if fake and not spec.is_default:
+        from comani.errors import CoManiValueError
+
+        raise CoManiValueError(f"--perception {spec.name} needs the simulator (the fake env "
+                               "has no cameras); drop --fake or the --perception setting")
     task = parse_task_list("0", suite)[0]
     built = time.perf_counter()
     the_policy = make_policy(policy, checkpoint=checkpoint, variant=variant)
@@ -252,6 +260,10 @@ def run_bench(suite: str = "mod", policy: str = "scripted", checkpoint: str | No
            if fake else make_env(suite, camera=needs_camera,
                                  control=getattr(the_policy, "control", "absolute")))
     setup_s = time.perf_counter() - built
+    if not spec.is_default:
+        from comani.sim.perception import perception_from_spec
+
+        env.set_perception(perception_from_spec(spec))
     try:
         keys = STATE_KEYS | frozenset(getattr(the_policy, "observation_keys", ()))
         env.set_observation_keys(keys)
@@ -264,12 +276,13 @@ def run_bench(suite: str = "mod", policy: str = "scripted", checkpoint: str | No
         stepping = time_env_steps(env, obs, steps, observation_keys=keys)
     finally:
         env.close()
-    running = time_episodes(suite, policy, checkpoint, variant, episodes, max_steps, fake)
+    running = time_episodes(suite, policy, checkpoint, variant, episodes, max_steps, fake,
+                            perception=perception)
     batched = {"batched": time_batched(suite, policy, checkpoint, variant, episodes, max_steps,
                                        fake, envs_per_worker)} if envs_per_worker else {}
     return {
         "suite": suite, "policy": policy, "checkpoint": checkpoint, "variant": variant,
-        "fake_env": fake,
+        "fake_env": fake, "perception": spec.name,
         "task": {"paper_index": task.paper_index.value, "code_id": task.code_id.value},
         "env_and_policy_setup_s": setup_s,
         **stepping, **latency, **running, **batched,
@@ -368,12 +381,13 @@ if __name__ == "__main__":
     parser.add_argument("--fake", action="store_true")
     parser.add_argument("--envs-per-worker", help="e.g. 1,4,8: batched episodes/min at each N")
     parser.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto")
+    parser.add_argument("--perception", help="a --perception spec (e.g. decimate:mm=1)")
     args = parser.parse_args()
     from policies.common.runtime import DEVICE_ENV, resolve_device
 
     os.environ[DEVICE_ENV] = resolve_device(args.device)  # as `comani bench --device` does
     bench_result = run_bench(args.suite, args.policy, args.checkpoint, args.variant,
                              args.episodes, args.steps, args.calls, args.max_steps, args.fake,
-                             parse_envs(args.envs_per_worker))
+                             parse_envs(args.envs_per_worker), args.perception)
     print_table(bench_result)
     print(f"wrote {write_result(bench_result)}")

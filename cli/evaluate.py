@@ -384,6 +384,10 @@ def bench(
         ),
     ] = None,
     device: Annotated[str | None, typer.Option("--device", help=DEVICE_HELP)] = None,
+    perception: Annotated[
+        str,
+        typer.Option("--perception", help=f"Perceive as in evaluation: {PERCEPTION_FORMS}."),
+    ] = "oracle",
 ) -> None:
     """Episodes/min, env steps/s versus raw MuJoCo (no rendering), policy latency per call and
     what its observation costs (rendering and perception apart)."""
@@ -401,7 +405,8 @@ def bench(
     envs = bench_eval.parse_envs(envs_per_worker)
     result = bench_eval.run_bench(suite=suite, policy=policy, checkpoint=checkpoint,
                                   variant=variant, episodes=episodes, steps=steps, calls=calls,
-                                  max_steps=max_steps, fake=fake, envs_per_worker=envs)
+                                  max_steps=max_steps, fake=fake, envs_per_worker=envs,
+                                  perception=perception)
     bench_eval.print_table(result)
     typer.echo(f"wrote {bench_eval.write_result(result, out)}")
 

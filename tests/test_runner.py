@@ -372,6 +372,21 @@ def test_cli_bench_on_the_fake_env_writes_its_json(tmp_path: Path) -> None:
     assert measured["env_steps_per_s"] > 0 and measured["policy_ms_median"] >= 0
     assert measured["env_step_over_physics"] is None  # no physics to compare with
     assert measured["task"] == {"paper_index": 0, "code_id": 1}
+    assert measured["perception"] == "oracle"
+
+
+def test_cli_bench_refuses_a_bad_perception_and_one_the_fake_env_cannot_perceive(
+        capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    from cli.main import main
+
+    args = ["bench", "--fake", "--policy", FAKE_POLICY, "--episodes", "1", "--steps", "5",
+            "--calls", "2", "--out", str(tmp_path)]
+    for spec, why in (("decimate:mm=50", "mm must be in (0, 10]"),
+                      ("decimate:mm=2.0", "decimate:mm=2 needs the simulator")):
+        code = main([*args, "--perception", spec])
+        err = capsys.readouterr().err.strip()
+        assert code == 2 and len(err.splitlines()) == 1 and why in err, err
+    assert not list(tmp_path.glob("*.json"))
 
 
 # ------------------------------------------------------------------------------ real simulator
