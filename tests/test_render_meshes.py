@@ -61,6 +61,22 @@ def test_a_fine_sphere_is_decimated_within_the_tolerance_and_no_further():
     assert np.all(np.abs(radii - 1) < 0.02)  # still a unit sphere
 
 
+def test_decimations_are_cached_on_disk_per_mesh_and_tolerance(tmp_path, monkeypatch):
+    from comani.sim import render_meshes
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    verts, faces = _sphere(3)
+    first = render_meshes._cached_simplification(verts, faces, 0.01)
+    (stored,) = (tmp_path / "comani" / "render-meshes").glob("*.npz")
+    monkeypatch.setattr(render_meshes, "simplify_within", None)  # a second decimation fails
+    again = render_meshes._cached_simplification(verts, faces, 0.01)
+    for a, b in zip(first, again, strict=True):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(TypeError):  # another tolerance is another entry
+        render_meshes._cached_simplification(verts, faces, 0.02)
+    assert stored.exists()
+
+
 @pytest.fixture(scope="module")
 def env():
     from comani.sim.testing import shared_env

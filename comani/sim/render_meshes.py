@@ -27,6 +27,8 @@ SMALL_MESH_FACES = 500
 DEVIATION_QUANTILE = 99.0
 #: Candidate triangles per point when the deviation is measured (nearest by centroid).
 _CANDIDATES = 16
+#: Part of every cache key: bump it when the decimation itself changes.
+CACHE_VERSION = 1
 
 
 def decimated_model(model: mujoco.MjModel, tolerance: float) -> mujoco.MjModel:
@@ -62,7 +64,8 @@ def decimated_model(model: mujoco.MjModel, tolerance: float) -> mujoco.MjModel:
 def _cached_simplification(verts: np.ndarray, faces: np.ndarray, tolerance: float
                            ) -> tuple[np.ndarray, np.ndarray]:
     digest = hashlib.sha1(verts.tobytes() + faces.tobytes()
-                          + f"{tolerance:.6g}:{DEVIATION_QUANTILE:g}".encode()).hexdigest()
+                          + f"{tolerance:.6g}:{DEVIATION_QUANTILE:g}:{SMALL_MESH_FACES}:"
+                          f"{CACHE_VERSION}".encode()).hexdigest()
     path = cache_dir("render-meshes") / f"{digest[:20]}.npz"
     if path.exists():
         with np.load(path) as stored:
