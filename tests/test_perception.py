@@ -560,6 +560,8 @@ def test_datasets_are_perceived_exactly_as_the_evaluator_perceives(env, point_mo
     ("noisy:jitter=0.005,erode=1,dropout=0.2", "noisy:erode=1,dropout=0.2,jitter=0.005"),
     ("delay:steps=5", "delay:steps=5"), ("front", "front"), ("front+wrist", "front+wrist"),
     ("refresh:share=0.50", "refresh:share=0.5"), ("decimate:mm=1.0", "decimate:mm=1"),
+    ("noisy:erode=2  front", "front noisy:erode=2"),
+    ("decimate:mm=1 refresh:share=0.5", "refresh:share=0.5 decimate:mm=1"),
 ])
 def test_perception_specs_parse_to_one_canonical_name(text, name):
     from comani.sim.perception_spec import parse_perception
@@ -571,12 +573,22 @@ def test_perception_specs_parse_to_one_canonical_name(text, name):
                                   "delay:steps=0", "delay:steps=30", "fisheye", "front+",
                                   "noisy:dropout=1.5", "refresh:share=0", "refresh:share=1.5",
                                   "refresh:steps=2", "decimate:mm=0", "decimate:mm=20",
-                                  "decimate:share=1"])
+                                  "decimate:share=1", "front wrist", "oracle front",
+                                  "noisy:erode=1 noisy:dropout=0.1", "front noisy:erode=x"])
 def test_bad_perception_specs_name_the_valid_forms(text):
     from comani.sim.perception_spec import PerceptionSpecError, parse_perception
 
     with pytest.raises(PerceptionSpecError, match="valid forms: oracle, noisy:erode=2"):
         parse_perception(text)
+
+
+def test_a_bad_clause_of_a_composed_spec_is_named_with_the_whole_spec():
+    from comani.sim.perception_spec import PerceptionSpecError, parse_perception
+
+    with pytest.raises(PerceptionSpecError, match=r"'front noisy:erode=x': erode='x'"):
+        parse_perception("front noisy:erode=x")
+    with pytest.raises(PerceptionSpecError, match=r"fused with '\+' \(front\+wrist\)"):
+        parse_perception("front wrist")
 
 
 def test_a_spec_builds_the_perception_it_names():
@@ -594,6 +606,9 @@ def test_a_spec_builds_the_perception_it_names():
     assert build("refresh:share=0.5").refresh_share == 0.5
     assert build("oracle").refresh_share == 0.0
     assert build("decimate:mm=1").mesh_tolerance == pytest.approx(0.001)
+    both = build("front noisy:erode=2 refresh:share=0.5 decimate:mm=1")
+    assert both.views == ("front",) and both.locator.erode_px == 2
+    assert both.refresh_share == 0.5 and both.mesh_tolerance == pytest.approx(0.001)
     assert build("oracle").mesh_tolerance == 0.0
 
 

@@ -12,6 +12,8 @@ Forms (``comani evaluate --perception``, ``comani sweep --settings``)::
     decimate:mm=1                            depth and masks drawn from meshes decimated
                                              within 1 mm (faster; comani.sim.render_meshes)
     front | wrist | shoulder | front+wrist   these views only (fused when several)
+    front noisy:erode=2 decimate:mm=1        several of the above, one per kind, joined by
+                                             spaces (quote it on a command line)
 
 The canonical string (:attr:`PerceptionSpec.name`) is part of a run's identity and of every
 record. Parsing imports no simulator, so the CLI can reject a bad spec before anything starts;
@@ -20,7 +22,7 @@ record. Parsing imports no simulator, so the CLI can reject a bad spec before an
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 from comani.errors import CoManiError
@@ -51,7 +53,8 @@ _KINDS: dict[str, dict[str, type]] = {
 }
 VALID_FORMS = ("oracle, noisy:erode=2, noisy:erode=1,dropout=0.2,jitter=0.005, delay:steps=5, "
                "refresh:share=0.5, decimate:mm=1, "
-               "or cameras such as front, wrist, shoulder, front+wrist")
+               "cameras such as front, wrist, shoulder, front+wrist, "
+               "or one of each kind joined by spaces ('front noisy:erode=2')")
 
 
 class PerceptionSpecError(CoManiError, ValueError):
@@ -72,21 +75,23 @@ class PerceptionSpec:
 
     @property
     def name(self) -> str:
-        """Canonical form: equal settings give equal strings (the run identity)."""
-        if self.views is not None:
-            return "+".join(self.views)
-        if self.delay_steps:
-            return f"delay:steps={self.delay_steps}"
-        if self.refresh_share:
-            return f"refresh:share={self.refresh_share:g}"
-        if self.mesh_tolerance_mm:
-            return f"decimate:mm={self.mesh_tolerance_mm:g}"
+        """Canonical form: equal settings give equal strings (the run identity). Clauses come
+        in one fixed order: views, noisy, delay, refresh, decimate."""
+        clauses = ["+".join(self.views)] if self.views is not None else []
         parts = [f"erode={self.erode_px}"] if self.erode_px else []
         if self.dropout:
             parts.append(f"dropout={self.dropout:g}")
         if self.jitter_std:
             parts.append(f"jitter={self.jitter_std:g}")
-        return f"noisy:{','.join(parts)}" if parts else DEFAULT_SPEC
+        if parts:
+            clauses.append(f"noisy:{','.join(parts)}")
+        if self.delay_steps:
+            clauses.append(f"delay:steps={self.delay_steps}")
+        if self.refresh_share:
+            clauses.append(f"refresh:share={self.refresh_share:g}")
+        if self.mesh_tolerance_mm:
+            clauses.append(f"decimate:mm={self.mesh_tolerance_mm:g}")
+        return " ".join(clauses) or DEFAULT_SPEC
 
     @property
     def is_default(self) -> bool:
@@ -103,47 +108,70 @@ def parse_perception(text: str | None) -> PerceptionSpec:
     text = (text or DEFAULT_SPEC).strip()
     if text == DEFAULT_SPEC:
         return PerceptionSpec()
+    clauses = text.split()
+    if len(clauses) == 1:
+        return _clause(text)
+    merged: dict[str, Any] = {}
+    kinds: set[str] = set()
+    for clause in clauses:
+        kind = clause.partition(":")[0] if ":" in clause else "views"
+        if clause == DEFAULT_SPEC:
+            raise _error(text, "oracle stands alone")
+        if kind in kinds:
+            raise _error(text, "views are one clause, fused with '+' (front+wrist)"
+                         if kind == "views" else f"{kind} is given twice")
+        kinds.add(kind)
+        spec = _clause(clause, text)
+        merged.update({f.name: getattr(spec, f.name) for f in fields(spec)
+                       if getattr(spec, f.name) != f.default})
+    return PerceptionSpec(**merged)
+
+
+def _clause(text: str, shown: str | None = None) -> PerceptionSpec:
+    """One clause: a corruption kind with its values, or views (errors quote ``shown``, the
+    whole spec)."""
+    shown = shown or text
     kind, sep, rest = text.partition(":")
     if not sep:
-        return _views(text)
+        return _views(text, shown)
     if kind not in _KINDS:
-        raise _error(text, f"unknown kind {kind!r}")
+        raise _error(shown, f"unknown kind {kind!r}")
     values: dict[str, Any] = {}
     for item in filter(None, rest.split(",")):
         key, eq, value = item.partition("=")
         key = key.strip()
         if not eq or key not in _KINDS[kind]:
-            raise _error(text, f"{kind} takes {', '.join(k + '=' for k in _KINDS[kind])}")
+            raise _error(shown, f"{kind} takes {', '.join(k + '=' for k in _KINDS[kind])}")
         try:
             values[key] = _KINDS[kind][key](value)
         except ValueError:
-            raise _error(text, f"{key}={value!r} is not a number") from None
+            raise _error(shown, f"{key}={value!r} is not a number") from None
     if not values:
-        raise _error(text, f"{kind} needs at least one of {', '.join(_KINDS[kind])}")
+        raise _error(shown, f"{kind} needs at least one of {', '.join(_KINDS[kind])}")
     if kind == "delay":
         if not 1 <= values["steps"] <= 9:
-            raise _error(text, "steps must be 1..9 (less than one 10-action chunk)")
+            raise _error(shown, "steps must be 1..9 (less than one 10-action chunk)")
         return PerceptionSpec(delay_steps=values["steps"])
     if kind == "refresh":
         if not 0 < values["share"] <= 1:
-            raise _error(text, "share must be in (0, 1]")
+            raise _error(shown, "share must be in (0, 1]")
         return PerceptionSpec(refresh_share=values["share"])
     if kind == "decimate":
         if not 0 < values["mm"] <= 10:
-            raise _error(text, "mm must be in (0, 10]")
+            raise _error(shown, "mm must be in (0, 10]")
         return PerceptionSpec(mesh_tolerance_mm=values["mm"])
     if values.get("erode", 0) < 0 or not 0 <= values.get("dropout", 0) < 1 \
             or values.get("jitter", 0) < 0:
-        raise _error(text, "erode >= 0, 0 <= dropout < 1 and jitter >= 0 (metres)")
+        raise _error(shown, "erode >= 0, 0 <= dropout < 1 and jitter >= 0 (metres)")
     return PerceptionSpec(erode_px=values.get("erode", 0), dropout=values.get("dropout", 0.0),
                           jitter_std=values.get("jitter", 0.0))
 
 
-def _views(text: str) -> PerceptionSpec:
+def _views(text: str, shown: str) -> PerceptionSpec:
     views = tuple(dict.fromkeys(v.strip() for v in text.split("+")))
     unknown = [v for v in views if v not in KNOWN_VIEWS]
     if unknown or not all(views):
-        raise _error(text, f"unknown camera {unknown[0] if unknown else ''!r}")
+        raise _error(shown, f"unknown camera {unknown[0] if unknown else ''!r}")
     return PerceptionSpec(views=views)
 
 
