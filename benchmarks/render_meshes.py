@@ -52,12 +52,13 @@ def main() -> None:
     cpu = {name: 0.0 for name in perceptions}
     gaps: dict[str, list[float]] = {key: [] for key in KEYS}
     pixel_change: dict[str, list[float]] = {key: [] for key in KEYS}
-    env.reset(parse_task_list(args.tasks, Suite.MOD)[0], 0)
+    tasks = parse_task_list(args.tasks, Suite.MOD)
+    env.reset(tasks[0], 0)
     for perception in perceptions.values():  # GL contexts and first draws out of the timing
         env.set_perception(perception)
         env.observe(KEYS)
     frames = 0
-    for task in parse_task_list(args.tasks, Suite.MOD):
+    for task in tasks:
         for k in range(args.scenes):
             env.reset(task, k)
             episode = run_expert(env, task)
@@ -73,11 +74,14 @@ def main() -> None:
                     observed[name] = env.observe(KEYS)
                     cpu[name] += time.process_time() - start
                 subtask = task.subtasks[0]
+                views = {name: view_frames(env, tol)
+                         for name, tol in (("full", 0.0), ("decimated", tolerance))}
                 for key, entity in (("patient_points", subtask.patient),
                                     ("target_points", subtask.target)):
                     if entity is None:
                         continue
-                    full, fast = (visible(env, entity, 0.0), visible(env, entity, tolerance))
+                    full, fast = (visible_surface(entity, views["full"]),
+                                  visible_surface(entity, views["decimated"]))
                     if full.pixels and fast.pixels:
                         gaps[key].append(float(np.linalg.norm(
                             full.world_points.mean(0) - fast.world_points.mean(0))))
@@ -113,13 +117,19 @@ def summary(values: list[float], scale: float) -> dict[str, float]:
             "max": round(scale * float(np.max(values)), 3)}
 
 
-def visible(env, entity, tolerance: float):
-    """What the default views see of ``entity`` now: every visible pixel, back-projected."""
-    from comani.sim.perception import DEFAULT_VIEWS, Perception
+def view_frames(env, tolerance: float) -> list:
+    """Depth + segmentation of the default views now, drawn with ``tolerance``."""
+    from comani.sim.perception import DEFAULT_VIEWS
 
     images = frozenset({"depth", "segmentation"})
-    frames = [env.cameras.render(images, camera=view, mesh_tolerance=tolerance)
-              for view in DEFAULT_VIEWS]
+    return [env.cameras.render(images, camera=view, mesh_tolerance=tolerance)
+            for view in DEFAULT_VIEWS]
+
+
+def visible_surface(entity, frames: list):
+    """What ``frames`` see of ``entity``: every visible pixel, back-projected."""
+    from comani.sim.perception import Perception
+
     return Perception().visible_surface(entity, frames)
 
 

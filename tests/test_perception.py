@@ -44,7 +44,8 @@ class _EmptyCameras:
     def __init__(self):
         self.renders = []
 
-    def render(self, images, width=None, height=None, camera="comani_shoulder"):
+    def render(self, images, width=None, height=None, camera="comani_shoulder", *,
+               mesh_tolerance=0.0):
         from comani.sim.camera import RenderedFrame
 
         self.renders.append((camera, frozenset(images)))

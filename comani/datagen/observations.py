@@ -170,7 +170,7 @@ class FewestDraws:
         self.cameras = cameras
 
     def render(self, images: frozenset[str], width: int | None = None,
-               height: int | None = None, camera: str = DEFAULT_CAMERA,
+               height: int | None = None, camera: str = DEFAULT_CAMERA, *,
                mesh_tolerance: float = 0.0) -> RenderedFrame:
         return self.cameras.render(images, width, height, camera, fewest_draws=True,
                                    mesh_tolerance=mesh_tolerance)

@@ -193,9 +193,10 @@ class FrameSource(Protocol):
     """What perception renders its frames with (:class:`Cameras`, or a test's stand-in)."""
 
     def render(self, images: frozenset[str], width: int | None = None,
-               height: int | None = None, camera: str = DEFAULT_CAMERA) -> RenderedFrame:
-        """The requested images of one camera at the current state (perception also passes
-        ``mesh_tolerance=`` when its own is set; see :meth:`Cameras.render`)."""
+               height: int | None = None, camera: str = DEFAULT_CAMERA, *,
+               mesh_tolerance: float = 0.0) -> RenderedFrame:
+        """The requested images of one camera at the current state (``mesh_tolerance``: see
+        :meth:`Cameras.render`)."""
 
 
 class Cameras:
@@ -246,15 +247,16 @@ class Cameras:
                 f"image size {size[1]}x{size[0]} is outside 1..{MAX_RENDER_SIZE} pixels (the "
                 "offscreen buffer is sized in comani.sim.robosuite_model.MAX_RENDER_SIZE)"
             )
-        key = (*size, float(mesh_tolerance))
+        tolerance = float(mesh_tolerance)
+        key = (*size, tolerance)
         if key not in self._renderers:
             model = self.model
-            if mesh_tolerance > 0:
-                if mesh_tolerance not in self._decimated:
+            if tolerance > 0:
+                if tolerance not in self._decimated:
                     from comani.sim.render_meshes import decimated_model
 
-                    self._decimated[mesh_tolerance] = decimated_model(model, mesh_tolerance)
-                model = self._decimated[mesh_tolerance]
+                    self._decimated[tolerance] = decimated_model(model, tolerance)
+                model = self._decimated[tolerance]
             self._renderers[key] = mujoco.Renderer(model, height=size[0], width=size[1])
             if len(self._renderers) == 1:
                 # registered after mujoco's EGL/OSMesa exit hook, so it runs before it: a

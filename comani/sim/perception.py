@@ -419,13 +419,8 @@ class Perception:
         needs = frozenset({"depth"}) | frozenset(self.locator.needs)
         reusable = all(getattr(reference, image) is not None for image in needs)
         return [reference if reusable and view == DEFAULT_CAMERA
-                else self._render(cameras, needs, view) for view in self._model_views()]
-
-    def _render(self, cameras: FrameSource, images: frozenset[str], view: str
-                ) -> RenderedFrame:
-        if self.mesh_tolerance:
-            return cameras.render(images, camera=view, mesh_tolerance=self.mesh_tolerance)
-        return cameras.render(images, camera=view)
+                else cameras.render(needs, camera=view, mesh_tolerance=self.mesh_tolerance)
+                for view in self._model_views()]
 
     def capture(self, cameras: FrameSource, world: WorldState,
                 geometry: Mapping[Entity, EntityGeometry], subtask: Subtask | None) -> None:
@@ -447,7 +442,8 @@ class Perception:
             images |= {"depth"} | set(self.locator.needs)
         elif "scene_points" in keys:
             images |= {"depth"}
-        frame = self._render(cameras, frozenset(images), DEFAULT_CAMERA)
+        frame = cameras.render(frozenset(images), camera=DEFAULT_CAMERA,
+                               mesh_tolerance=self.mesh_tolerance)
         rng = self.step_rng(world.step)
         out: dict[str, Any] = {}
         for key in keys & _IMAGE_KEYS:

@@ -108,12 +108,9 @@ def parse_perception(text: str | None) -> PerceptionSpec:
     text = (text or DEFAULT_SPEC).strip()
     if text == DEFAULT_SPEC:
         return PerceptionSpec()
-    clauses = text.split()
-    if len(clauses) == 1:
-        return _clause(text)
     merged: dict[str, Any] = {}
     kinds: set[str] = set()
-    for clause in clauses:
+    for clause in text.split():
         kind = clause.partition(":")[0] if ":" in clause else "views"
         if clause == DEFAULT_SPEC:
             raise _error(text, "oracle stands alone")
@@ -127,10 +124,9 @@ def parse_perception(text: str | None) -> PerceptionSpec:
     return PerceptionSpec(**merged)
 
 
-def _clause(text: str, shown: str | None = None) -> PerceptionSpec:
+def _clause(text: str, shown: str) -> PerceptionSpec:
     """One clause: a corruption kind with its values, or views (errors quote ``shown``, the
     whole spec)."""
-    shown = shown or text
     kind, sep, rest = text.partition(":")
     if not sep:
         return _views(text, shown)

@@ -10,6 +10,7 @@ RGB images are untouched. Opt-in (``--perception decimate:mm=1``): it changes th
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import os
 
@@ -39,8 +40,6 @@ def decimated_model(model: mujoco.MjModel, tolerance: float) -> mujoco.MjModel:
     :data:`DEVIATION_QUANTILE` percent of them. Meshes a colliding geom uses are never touched.
     Decimations are cached on disk (``~/.cache/comani/render-meshes``).
     """
-    import copy
-
     render = copy.copy(model)
     for mesh in _visual_only_meshes(model):
         verts, faces = _mesh(model, mesh)
