@@ -9,7 +9,7 @@ from typing import Annotated
 
 import typer
 
-from cli.choices import SuiteChoice
+from cli.choices import PERCEPTION_FORMS, SuiteChoice
 from comani.errors import CoManiValueError
 
 
@@ -139,6 +139,14 @@ def generate(
             "they move rigidly with their object. 5 is ~1.7x faster overall.",
         ),
     ] = 1,
+    perception: Annotated[
+        str | None,
+        typer.Option(
+            "--perception",
+            help=f"Perceive the entity points with this setting: {PERCEPTION_FORMS}. The "
+            "dataset records it; models trained on it are evaluated with it by default.",
+        ),
+    ] = None,
     fresh: Annotated[
         bool, typer.Option("--fresh", help="Discard unfinished parts of --out.")
     ] = False,
@@ -149,8 +157,13 @@ def generate(
     from comani.datagen.generate import FactorySpec, GenerationError, RunSettings, parts_dir
     from comani.datagen.hdf5 import OPTIONAL_OBS
     from comani.datagen.simgen import config_from_dict
+    from comani.sim.perception_spec import PerceptionSpecError, parse_perception
 
     console = Console()
+    try:
+        spec = parse_perception(perception)
+    except PerceptionSpecError as exc:
+        _fail(str(exc))
     extra_obs = [k.strip() for k in obs.split(",") if k.strip()]
     unknown = sorted(set(extra_obs) - set(OPTIONAL_OBS))
     if unknown:
@@ -167,16 +180,21 @@ def generate(
     config = config_from_dict({"selection": selection.value}).to_dict()
     kwargs = {"suite": suite.value, "parts": str(parts_dir(out)), "obs_keys": extra_obs,
               "source_path": str(source) if source else None, "num_sources": num_sources,
-              "config": config, "image_size": image_size, "points_every": points_every}
+              "config": config, "image_size": image_size, "points_every": points_every,
+              "perception": spec.name}
     identity = {"obs": sorted(extra_obs), "source": str(source) if source else "experts",
                 "num_sources": num_sources, "config": config, "image_size": image_size,
                 "points_every": points_every}
+    if not spec.is_default:  # absent when default, so parts written before the option resume
+        identity["perception"] = spec.name
     settings = RunSettings(suite=suite_enum, tasks=task_list, demos=demos, out=out,
                            factory=FactorySpec("comani.datagen.simgen:MimicGenFactory", kwargs),
                            workers=workers, seed=seed, max_attempts=max_attempts,
                            valid_fraction=valid_fraction, identity=identity, fresh=fresh)
     labels = ", ".join(f"{t.label} (code:{t.code_id.value})" for t in task_list)
-    console.print(f"generating {demos} demos x {len(task_list)} tasks -> {out}\n  {labels}")
+    perceived = "" if spec.is_default else f", perception {spec.name!r}"
+    console.print(f"generating {demos} demos x {len(task_list)} tasks -> {out}{perceived}\n"
+                  f"  {labels}")
     try:
         from cli.progress import generate_columns, rich_progress
         from comani.datagen.generate import run_generation
@@ -192,6 +210,16 @@ def generate(
 
 
 dataset_app = typer.Typer(help="Inspect and check generated datasets.", no_args_is_help=True)
+
+
+def perception_line(perception: dict) -> str:
+    """How a dataset's entity points were perceived, as ``comani dataset info`` says it."""
+    if not perception:
+        return "perception: not recorded (perception v1 or synthetic data)"
+    views = "+".join(perception.get("views") or ())
+    mode = perception.get("point_mode")
+    return (f"perception: v{perception.get('version')} {perception.get('spec', 'oracle')!r}"
+            f" (views {views}{f', points as {mode}' if mode else ''})")
 
 
 @dataset_app.command("info")
@@ -214,6 +242,7 @@ def info(
                 first = ds.demo(ds.names[0])
                 obs_shapes = {k: list(v.shape[1:]) for k, v in first.obs.items()}
             meta, total, names = ds.meta, ds.total, len(ds.names)
+            perception = dict(ds.env_args.get("perception") or {})
             # a demo deleted from the file (h5py `del`) is still named by the masks
             missing = sorted((set(ds.mask("train")) | set(ds.mask("valid"))) - set(ds.names))
     except DatasetError as exc:
@@ -223,7 +252,8 @@ def info(
     rates = {(r["suite"], r["paper_index"]): r for r in stats.get("tasks", [])}
     if as_json:
         typer.echo(json.dumps({"path": str(path), "meta": meta, "demos": names, "total": total,
-                               "missing_demos": missing, "obs": obs_shapes, "tasks": [
+                               "missing_demos": missing, "obs": obs_shapes,
+                               "perception": perception, "tasks": [
                                    {"suite": r.suite, "paper_index": r.paper_index,
                                     "code_id": r.code_id, "instruction": r.instruction,
                                     "demos": r.demos, "valid": r.valid,
@@ -245,6 +275,7 @@ def info(
                       f"{rate:.0%}" if rate is not None else "-")
     console.print(table)
     console.print("obs: " + ", ".join(f"{k}{tuple(v)}" for k, v in obs_shapes.items()))
+    console.print(perception_line(perception), highlight=False)
     if missing:
         console.print(f"[yellow]warning: the train/valid masks name {len(missing)} demo(s) the "
                       f"file lacks ({', '.join(missing[:10])}); `comani dataset verify {path}` "

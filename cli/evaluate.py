@@ -149,12 +149,14 @@ def evaluate(
         ),
     ] = False,
     perception: Annotated[
-        str,
+        str | None,
         typer.Option(
             "--perception",
-            help=f"Perception stress setting: {PERCEPTION_FORMS}. Part of the run's identity.",
+            help=f"Perception setting: {PERCEPTION_FORMS}. Default: the one the checkpoint's "
+            "training points were perceived with (oracle when it does not say). Part of the "
+            "run's identity.",
         ),
-    ] = "oracle",
+    ] = None,
     isolate: Annotated[
         str,
         typer.Option(

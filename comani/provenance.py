@@ -198,6 +198,27 @@ def trained_perception_versions(provenance: Mapping[str, Any]) -> list[int]:
                    if isinstance(d.get("perception_version"), int)})
 
 
+def trained_perception_specs(provenance: Mapping[str, Any]) -> list[str]:
+    """The ``--perception`` settings the training files say perceived their points (none: not
+    recorded, as in files from before the field, which were all perceived with the default)."""
+    return sorted({d["perception_spec"] for d in provenance.get("datasets", [])
+                   if isinstance(d.get("perception_spec"), str)})
+
+
+def training_perception(checkpoint: str | Path | None) -> str | None:
+    """The ``--perception`` setting a model is evaluated with when none is given: the one its
+    training points were perceived with, so train and test perceive alike. None when the
+    checkpoint does not say. Raises :class:`PerceptionMismatchError` when its files disagree."""
+    provenance = checkpoint_provenance(checkpoint)
+    specs = [] if provenance is None else trained_perception_specs(provenance)
+    if len(specs) > 1:
+        raise PerceptionMismatchError(
+            f"{checkpoint} was trained on points perceived in several ways "
+            f"({'; '.join(repr(s) for s in specs)}): pass --perception to say which to "
+            "evaluate with")
+    return specs[0] if specs else None
+
+
 def perception_mismatch(provenance: Mapping[str, Any]) -> str | None:
     """``"was trained on points of perception v1, this CoMani perceives with v2"``, or None
     when every recorded version is this CoMani's (or none is recorded)."""

@@ -226,3 +226,34 @@ def test_add_obs_refuses_zero_workers(tmp_path):
 
     with pytest.raises(ValueError, match="--workers 0: use 1 or more processes"):
         add_observations(tmp_path / "a.hdf5", tmp_path / "b.hdf5", ["rgb"], workers=0)
+
+
+@pytest.mark.sim
+def test_add_obs_re_perceives_tracks_as_the_source_was_perceived(tmp_path, monkeypatch):
+    """A file generated with ``--perception`` gets its tracks from that same perception."""
+    pytest.importorskip("mujoco")
+    from comani.datagen import observations
+    from comani.datagen.simgen import perception_provenance
+
+    states, xml = _env_states(3)
+    src = tmp_path / "mod.hdf5"
+    env_args = {"env_name": "CoMani-mod", "type": 1,
+                "env_kwargs": {"suite": "mod", "control": "absolute", "image_size": 32},
+                "perception": perception_provenance("refresh:share=0.5")}
+    base = make_demo(task_index=0, length=3, seed=0)
+    with DatasetWriter(src, env_args=env_args, suite="mod", scene_set_version="t") as writer:
+        writer.add(Demo(actions=base.actions, states=states, obs=base.obs, meta=base.meta,
+                        model_file=xml))
+    built = []
+    make_env = observations.RenderJob.make_env
+
+    def spy(job, dataset):
+        env = make_env(job, dataset)
+        built.append(env.perception)
+        return env
+
+    monkeypatch.setattr(observations.RenderJob, "make_env", spy)
+    out = tmp_path / "mod-tracks.hdf5"
+    observations.add_observations(src, out, [], point_mode="track")
+    assert [p.refresh_share for p in built] == [0.5] and built[0].mode == "track"
+    assert observations.recorded_perception(out)["spec"] == "refresh:share=0.5"

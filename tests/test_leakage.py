@@ -332,14 +332,14 @@ def test_exclude_ood_anywhere_trains_a_model_every_suite_can_evaluate(
 
 # -- perception version: a model's points must mean what this CoMani's perception makes ----------
 
-def _perceived_by(path: Path, version: int) -> Path:
-    """``path`` (a synthetic dataset) marked as perceived by perception ``version``."""
+def _perceived_by(path: Path, version: int, spec: str = "oracle") -> Path:
+    """``path`` (a synthetic dataset) marked as perceived by perception ``version``, ``spec``."""
     import h5py
 
     with h5py.File(path, "r+") as handle:
         env_args = json.loads(handle["data"].attrs["env_args"])
         handle["data"].attrs["env_args"] = json.dumps(
-            {**env_args, "perception": {"version": version, "spec": "oracle"}})
+            {**env_args, "perception": {"version": version, "spec": spec}})
     return path
 
 
@@ -418,3 +418,52 @@ def test_cli_refuses_a_stale_perception_checkpoint_in_one_line(
     assert main([*args, "--out", str(tmp_path / "run"), "--allow-perception-mismatch"]) == 0
     (record,) = [json.loads(line) for line in (tmp_path / "run" / "episodes.jsonl").open()]
     assert "perception v1" in record["trained_on"]["perception_mismatch"]
+
+
+def _episode_perceived(env, policy, task, init_index, *, perception=None, **kwargs):
+    """The fake rollout, taking the ``--perception`` setting the real one installs."""
+    return fakes.run_episode(env, policy, task, init_index, **kwargs)
+
+
+def test_a_model_is_evaluated_as_its_training_points_were_perceived(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Data generated with ``--perception`` says so; the model carries it; ``comani evaluate``
+    perceives with it unless told otherwise, and refuses to guess between two."""
+    from cli.main import main
+    from comani.sim.perception_spec import PERCEPTION_VERSION
+
+    cfg = TrainConfig(steps=1, batch_size=4, warmup_steps=0, save_every=1, log_every=1)
+    spec = "refresh:share=0.5 decimate:mm=1"
+
+    def dataset(name: str, perceived: str) -> Path:
+        return _perceived_by(write_synthetic_dataset(
+            tmp_path / f"{name}.hdf5", parse_task_list("0", Suite.MOD), demos_per_task=2,
+            length=6), PERCEPTION_VERSION, perceived)
+
+    checkpoint = train_loop(_Regression(), _DemoDataset(dataset("v3", spec)), cfg,
+                            tmp_path / "train", policy="toy", config={},
+                            dataset_hash="v3").checkpoint
+    (entry,) = load_checkpoint(checkpoint)["provenance"]["datasets"]
+    assert entry["perception_spec"] == spec
+
+    def evaluate(name: str, *extra: str) -> int:
+        return main(["evaluate", "--policy", FAKE_POLICY, "--suite", "mod", "--tasks", "0",
+                     "-n", "1", "--checkpoint", str(checkpoint), "--no-progress",
+                     "--env-factory", "comani.evaluation.fakes:make_env",
+                     "--episode-fn", "tests.test_leakage:_episode_perceived",
+                     "--out", str(tmp_path / name), *extra])
+
+    def perceived(name: str) -> str:
+        return json.loads((tmp_path / name / "run.json").read_text())["perception"]
+
+    assert evaluate("as-trained") == 0 and perceived("as-trained") == spec
+    assert evaluate("stressed", "--perception", "oracle") == 0
+    assert perceived("stressed") == "oracle"
+    # two files perceived differently: the evaluator does not pick one
+    write_sidecar(checkpoint, {**checkpoint_provenance(checkpoint), "datasets": [
+        dict(entry), {**entry, "path": "other.hdf5", "perception_spec": "oracle"}]})
+    capsys.readouterr()
+    assert evaluate("mixed") == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--perception" in err and repr(spec) in err
+    assert not (tmp_path / "mixed").exists()

@@ -624,6 +624,17 @@ def test_evaluate_rejects_a_bad_perception_spec_in_one_line(capsys, tmp_path):
     assert not (tmp_path / "run").exists()
 
 
+def test_generate_rejects_a_bad_perception_spec_in_one_line(capsys, tmp_path):
+    from cli.main import main
+
+    out = tmp_path / "mod.hdf5"
+    code = main(["generate", "--suite", "mod", "--perception", "decimate:mm=-1", "--out",
+                 str(out)])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and "--perception" in err
+    assert list(tmp_path.iterdir()) == []
+
+
 def _episode_hurt_by_corruption(env, policy, task, init_index, *, perception=None, **kwargs):
     """The fake rollout, failing every other initial state under a corrupted perception."""
     from comani.evaluation import fakes
@@ -695,8 +706,43 @@ def test_datasets_record_the_perception_that_made_their_points():
     from comani.tasks import Suite
 
     recorded = env_args(Suite.MOD, 128)["perception"]
-    assert recorded["version"] == PERCEPTION_VERSION >= 2
+    assert recorded["version"] == PERCEPTION_VERSION >= 2 and recorded["spec"] == "oracle"
     assert recorded["views"] == list(DEFAULT_VIEWS) and recorded["min_visible_pixels"] == 16
+    chosen = env_args(Suite.MOD, 128, "decimate:mm=1 front")["perception"]
+    assert chosen["spec"] == "front decimate:mm=1" and chosen["views"] == ["front"]
+
+
+def test_dataset_info_says_how_the_points_were_perceived():
+    from cli.datagen import perception_line
+    from comani.datagen.simgen import env_args
+    from comani.sim.perception import DEFAULT_VIEWS, PERCEPTION_VERSION
+    from comani.tasks import Suite
+
+    recorded = env_args(Suite.MOD, 128, "refresh:share=0.5")["perception"]
+    assert perception_line(recorded) == (f"perception: v{PERCEPTION_VERSION} "
+                                         f"'refresh:share=0.5' (views {'+'.join(DEFAULT_VIEWS)})")
+    assert perception_line({**recorded, "point_mode": "track"}).endswith(", points as track)")
+    assert "not recorded" in perception_line({})
+
+
+@pytest.mark.sim
+def test_generation_perceives_with_the_setting_it_records():
+    """``comani generate --perception``: the factory's env perceives as its files say."""
+    pytest.importorskip("mujoco")
+    from comani.datagen.simgen import MimicGenFactory
+
+    factory = MimicGenFactory("mod", "/nonexistent-parts", perception="refresh:share=0.5")
+    try:
+        assert factory.env.perception.refresh_share == 0.5
+        assert factory.env_args()["perception"]["spec"] == "refresh:share=0.5"
+    finally:
+        factory.close()
+    default = MimicGenFactory("mod", "/nonexistent-parts")
+    try:
+        assert default.env.perception.refresh_share == 0.0
+        assert default.env_args()["perception"]["spec"] == "oracle"
+    finally:
+        default.close()
 
 
 def test_expert_phases_come_from_the_gripper_commands():

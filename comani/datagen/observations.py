@@ -214,11 +214,14 @@ class RenderJob:
     image_size: int
     point_mode: str | None = None
     fewest_draws: bool = True
+    #: The ``--perception`` setting the source's points were perceived with (its env_args):
+    #: re-perceived points (``point_mode``) are perceived alike.
+    perception: str | None = None
 
     def make_env(self, dataset: Dataset) -> Any:
         env = dataset_env(dataset, image_size=self.image_size)
         if self.point_mode is not None:
-            env.set_perception(perception_from_spec(parse_perception(None),
+            env.set_perception(perception_from_spec(parse_perception(self.perception),
                                                     mode=self.point_mode))
         return env
 
@@ -305,7 +308,7 @@ def add_observations(src: str | Path, out: str | Path, keys: Sequence[str],
         if image_size is not None:
             env_kwargs["image_size"] = int(image_size)
         job = RenderJob(str(src), keys, int(env_kwargs.get("image_size", 128)), point_mode,
-                        fewest_draws)
+                        fewest_draws, recorded_perception(src).get("spec"))
         env_args = {**dataset.env_args, "env_kwargs": env_kwargs}
         entity_keys: tuple[str, ...] = ()
         if point_mode is not None:

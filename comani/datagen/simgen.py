@@ -73,27 +73,31 @@ def env_suite(suite: Suite) -> Suite:
     return Suite.MOD if suite is Suite.SEQ else suite
 
 
-def env_args(suite: Suite, image_size: int) -> dict[str, Any]:
+def env_args(suite: Suite, image_size: int, perception: str | None = None) -> dict[str, Any]:
     """robomimic's ``env_args``: enough to rebuild the env with ``comani.sim.make_env``, and
-    the perception that made the points (its version marks datasets of an older perception)."""
+    the perception that made the points (its version marks datasets of an older perception;
+    its ``spec`` the ``--perception`` setting, which the evaluator then perceives with)."""
     return {"env_name": f"CoMani-{suite.value}", "type": 1,
             "env_kwargs": {"suite": env_suite(suite).value, "control": "absolute",
                            "image_size": int(image_size), "camera": False},
-            "perception": perception_provenance()}
+            "perception": perception_provenance(perception)}
 
 
-def perception_provenance() -> dict[str, Any]:
-    """How the dataset's points were perceived; datasets without it predate perception v2
-    (shoulder camera only, per-step sampling with replacement) and are superseded."""
+def perception_provenance(perception: str | None = None) -> dict[str, Any]:
+    """How the dataset's points were perceived (``perception``: a ``--perception`` spec, the
+    default when None); datasets without it predate perception v2 (shoulder camera only,
+    per-step sampling with replacement) and are superseded."""
     from comani.sim.perception import (
         DEFAULT_VIEWS,
         MIN_VISIBLE_PIXELS,
         PERCEPTION_VERSION,
         POLICY_CALL_STRIDE,
     )
-    from comani.sim.perception_spec import DEFAULT_SPEC
+    from comani.sim.perception_spec import parse_perception
 
-    return {"version": PERCEPTION_VERSION, "spec": DEFAULT_SPEC, "views": list(DEFAULT_VIEWS),
+    spec = parse_perception(perception)
+    return {"version": PERCEPTION_VERSION, "spec": spec.name,
+            "views": list(spec.views or DEFAULT_VIEWS),
             "min_visible_pixels": MIN_VISIBLE_PIXELS, "cadence_stride": POLICY_CALL_STRIDE}
 
 
@@ -235,8 +239,11 @@ class MimicGenFactory:
     def __init__(self, suite: str, parts: str, obs_keys: Sequence[str] = (),
                  source_path: str | None = None, num_sources: int = 10,
                  config: dict[str, Any] | None = None, image_size: int = 128,
-                 points_every: int = 1, env_factory: Callable[..., Any] | None = None) -> None:
+                 points_every: int = 1, env_factory: Callable[..., Any] | None = None,
+                 perception: str | None = None) -> None:
         from comani.sim.env import make_env
+        from comani.sim.perception import perception_from_spec
+        from comani.sim.perception_spec import parse_perception
 
         self.suite = Suite.parse(suite)
         self.parts = Path(parts)
@@ -249,12 +256,20 @@ class MimicGenFactory:
         self.timer = Timer()
         self.env = (env_factory or make_env)(env_suite(self.suite),
                                              image_size=image_size, control="absolute", seed=0)
+        spec = parse_perception(perception)
+        self.perception = spec.name  # what env_args records, so the evaluator perceives alike
+        if not spec.is_default:
+            self.env.set_perception(perception_from_spec(spec))
         self.env.set_observation_keys(())
         self._sources: dict[str, list[SourceDemo]] = {}
         self._model_xml: str | None = None
 
     def close(self) -> None:
         self.env.close()
+
+    def env_args(self) -> dict[str, Any]:
+        """The ``env_args`` every file this factory writes carries."""
+        return env_args(self.suite, self.image_size, self.perception)
 
     # ---------------------------------------------------------------- sources
     def sources(self, task: Task) -> list[SourceDemo]:
@@ -291,7 +306,7 @@ class MimicGenFactory:
         """Scripted-expert episodes on source scenes, written in the dataset layout."""
         from comani.datagen.source_demos import run_expert
 
-        with DatasetWriter(path, env_args=env_args(self.suite, self.image_size),
+        with DatasetWriter(path, env_args=self.env_args(),
                            suite=task.suite.value, scene_set_version="sources") as writer:
             kept, tries = 0, 0
             while kept < self.num_sources:
@@ -347,9 +362,9 @@ class MimicGenFactory:
             demo = self._demo(task, scene.states, np.asarray(scene.actions), scene.trajectory,
                               segments, plan.source_names, seed=attempt_scene, timer=timer)
             return SlotResult(demo, attempt + 1, time.perf_counter() - started,
-                              env_args(self.suite, self.image_size), timer.seconds, failures)
+                              self.env_args(), timer.seconds, failures)
         return SlotResult(None, max_attempts, time.perf_counter() - started,
-                          env_args(self.suite, self.image_size), timer.seconds, failures)
+                          self.env_args(), timer.seconds, failures)
 
     def _demo(self, task: Task, states: Sequence[np.ndarray], actions: np.ndarray,
               trajectory: Sequence[WorldState], segments: Sequence[Segment],

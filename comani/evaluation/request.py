@@ -123,10 +123,14 @@ class EvaluationRequest:
         """Whether each worker runs the policy in a child process (``--isolate``)."""
         return should_isolate(self.policy, self.isolate)
 
-    @property
-    def perception_name(self) -> str:
-        """The canonical name of the ``--perception`` setting (a bad one fails here)."""
-        return parse_perception(self.perception).name
+    def perception_name(self, checkpoint: str | None = None) -> str:
+        """The canonical name of the ``--perception`` setting (a bad one fails here); when none
+        was given, the one ``checkpoint``'s training points were perceived with (the default
+        when it does not say)."""
+        from comani.provenance import training_perception
+
+        spec = self.perception if self.perception is not None else training_perception(checkpoint)
+        return parse_perception(spec).name
 
     @property
     def uses_simulator(self) -> bool:
@@ -187,7 +191,7 @@ class EvaluationRequest:
             trials=trials, switch=self.switch, seed=self.seed, checkpoint=stored,
             checkpoint_sha256=sha, variant=self.variant, record=self.record,
             max_steps=self.max_steps, image_size=self.image_size,
-            policy_kwargs=dict(self.policy_kwargs), perception=self.perception_name,
+            policy_kwargs=dict(self.policy_kwargs), perception=self.perception_name(checkpoint),
             point_mode=declared.point_mode, privileged=declared.privileged, device=self.device,
             scenes=scenes,
             env_factory=injected(self.env_factory),

@@ -432,12 +432,16 @@ class WindowDataset(Dataset):
 
 def source_entry(path: str | os.PathLike[str]) -> dict[str, Any]:
     """How provenance and packs name a training file: ``path`` (relative to the checkout when
-    inside it), ``sha256`` and, when the file records it, ``perception_version`` (the
-    evaluator refuses a model whose points another perception version made: comani.provenance)."""
+    inside it), ``sha256`` and, when the file records them, ``perception_version`` (the
+    evaluator refuses a model whose points another perception version made) and
+    ``perception_spec`` (the ``--perception`` setting it then perceives with by default;
+    comani.provenance)."""
     entry: dict[str, Any] = {"path": portable_path(path), "sha256": file_sha256(path)}
-    version = recorded_perception(path).get("version")
-    if isinstance(version, int):
-        entry["perception_version"] = version
+    perceived = recorded_perception(path)
+    if isinstance(perceived.get("version"), int):
+        entry["perception_version"] = perceived["version"]
+    if isinstance(perceived.get("spec"), str):
+        entry["perception_spec"] = perceived["spec"]
     return entry
 
 
