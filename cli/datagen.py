@@ -164,6 +164,9 @@ def generate(
         spec = parse_perception(perception)
     except PerceptionSpecError as exc:
         _fail(str(exc))
+    if spec.delay_steps:
+        _fail(f"--perception {spec.name!r}: delay is the latency of the evaluator's policy "
+              "calls, which generation does not make; drop the delay clause")
     extra_obs = [k.strip() for k in obs.split(",") if k.strip()]
     unknown = sorted(set(extra_obs) - set(OPTIONAL_OBS))
     if unknown:

@@ -628,11 +628,12 @@ def test_generate_rejects_a_bad_perception_spec_in_one_line(capsys, tmp_path):
     from cli.main import main
 
     out = tmp_path / "mod.hdf5"
-    code = main(["generate", "--suite", "mod", "--perception", "decimate:mm=-1", "--out",
-                 str(out)])
-    err = capsys.readouterr().err.strip()
-    assert code == 2 and len(err.splitlines()) == 1 and "--perception" in err
-    assert list(tmp_path.iterdir()) == []
+    for spec in ("decimate:mm=-1", "front delay:steps=5"):
+        code = main(["generate", "--suite", "mod", "--perception", spec, "--out", str(out)])
+        err = capsys.readouterr().err.strip()
+        assert code == 2 and len(err.splitlines()) == 1 and "--perception" in err
+        assert list(tmp_path.iterdir()) == []
+    assert "drop the delay clause" in err
 
 
 def _episode_hurt_by_corruption(env, policy, task, init_index, *, perception=None, **kwargs):
