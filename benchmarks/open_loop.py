@@ -17,7 +17,11 @@ the window's current step ``t`` with the demonstrated commands ``actions[t .. t+
   camera pose): the same chunk error when those observation keys come from another
   demonstration's window (same frame offsets) and everything else is the window's own.
   A policy whose error does not grow does not use those inputs: it fits its data from the rest
-  (DP3's closed-loop failure, docs/baselines.md, was read this way).
+  (DP3's closed-loop failure, docs/baselines.md, was read this way). For images and scene
+  point clouds that swap is confounded: the other window's pixels show the other robot too.
+  ``--swap objects`` removes it: the window's own states, with only the objects moved to where
+  the other window's objects stood, are re-rendered (the same robot, the objects elsewhere), and
+  every scene input is taken from those frames. This one needs the simulator.
 
 No simulator is involved, so it runs anywhere the dataset is. Results go to
 ``benchmarks/results/open_loop-<policy>-<time>.json``.
@@ -68,6 +72,51 @@ def scene_keys(observation_keys: frozenset[str]) -> list[str]:
     return sorted(set(observation_keys) - PROPRIO_KEYS - ROBOT_AND_CAMERA_KEYS)
 
 
+class ObjectSwap:
+    """``--swap objects``: a window's frames re-rendered with the objects where another
+    demonstration's window had them, the robot left where it was."""
+
+    def __init__(self, data: str | Path, keys: Sequence[str]) -> None:
+        from comani.datagen.hdf5 import open_dataset
+        from comani.datagen.verify import dataset_env
+
+        with open_dataset(data) as opened:
+            self.env = dataset_env(opened)
+        self.keys = tuple(keys)
+
+    def _stored(self, dataset: Any, sample: dict[str, Any], key: str) -> np.ndarray:
+        """``key`` (``states`` or an ``obs/`` array) at the window's observation frames."""
+        import h5py
+
+        demo, t = (int(v) for v in sample["index"])
+        info = dataset.demos[demo]
+        frames = dataset.window_frames(demo, t)[0]
+        with h5py.File(dataset.paths[info.file_index], "r") as handle:
+            return np.asarray(handle[f"data/{info.group}/{key}"][:])[frames]
+
+    def frames(self, dataset: Any, sample: dict[str, Any], donor: dict[str, Any],
+               subtask: Any) -> dict[str, np.ndarray]:
+        """The scene keys of ``sample``'s window, its objects posed as in ``donor``'s."""
+        from comani.datagen.hdf5 import OBJECT_NAMES
+        from comani.datagen.observations import render_observations
+        from comani.tasks import Entity
+
+        states = self._stored(dataset, sample, "states")
+        poses = self._stored(dataset, donor, "obs/object_poses")
+        env, moved = self.env, []
+        for state, posed in zip(states, poses, strict=True):
+            env.set_state(state)
+            for name, pose in zip(OBJECT_NAMES, posed, strict=True):
+                address = env.index.free_qpos[Entity(name)]
+                env.data.qpos[address:address + 7] = pose
+            moved.append(env.get_state())
+        env.set_subtask(subtask)
+        return render_observations(env, moved, self.keys)
+
+    def close(self) -> None:
+        self.env.close()
+
+
 def _window_of_another_demo(dataset: Any, demo: int, rng: np.random.Generator) -> dict:
     """A random window of ``dataset`` from any demonstration but ``demo``."""
     while True:
@@ -90,8 +139,11 @@ def open_loop(policy: Any, data: str | Path, windows: int = 64, history: int = 1
     from policies.common.dataset import WindowDataset
 
     keys = sorted(set(policy.observation_keys) | {"eef_pos"})
-    if "scene" in swap:
-        swap = sorted((set(swap) - {"scene"}) | set(scene_keys(policy.observation_keys)))
+    moving = "objects" in swap
+    if moving and len(swap) > 1:
+        raise SystemExit("--swap objects re-renders every scene input itself; give it alone")
+    if moving or "scene" in swap:
+        swap = sorted((set(swap) - {"scene", "objects"}) | set(scene_keys(policy.observation_keys)))
     unread = sorted(set(swap) - set(policy.observation_keys))
     if unread:
         raise SystemExit(f"--swap {','.join(unread)}: not an input of this policy; it reads "
@@ -101,6 +153,7 @@ def open_loop(policy: Any, data: str | Path, windows: int = 64, history: int = 1
     if swap and len(dataset.demos) < 2:
         raise SystemExit(f"--swap needs another demonstration to take {','.join(swap)} from; "
                          f"{data} holds one")
+    mover = ObjectSwap(data, swap) if moving else None
     rng = np.random.default_rng(seed)
     picks = rng.choice(len(dataset), size=min(windows, len(dataset)), replace=False)
     errors, swapped, holds, gripper_ok, progress = [], [], [], [], []
@@ -114,8 +167,9 @@ def open_loop(policy: Any, data: str | Path, windows: int = 64, history: int = 1
         errors.append(np.linalg.norm(predicted[:, :3] - demonstrated[:, :3], axis=-1))
         if swap:  # the same window, with ``swap`` seen in another demonstration's window
             donor = _window_of_another_demo(dataset, int(sample["index"][0]), rng)
+            seen = donor["obs"] if mover is None else mover.frames(dataset, sample, donor, subtask)
             for i, obs in zip(range(first, history), frames, strict=True):
-                obs.update({k: donor["obs"][k][i] for k in swap})
+                obs.update({k: seen[k][i] for k in swap})
             other = np.asarray(_chunk(policy, subtask, frames)["actions"], float)
             swapped.append(np.linalg.norm(other[:, :3] - demonstrated[:, :3], axis=-1))
         holds.append(np.linalg.norm(sample["obs"]["eef_pos"][-1] - demonstrated[:, :3], axis=-1))
@@ -127,8 +181,11 @@ def open_loop(policy: Any, data: str | Path, windows: int = 64, history: int = 1
               "position_error_per_step_m": [round(float(e), 4) for e in per_step],
               "hold_error_m": float(np.mean(holds)),
               "gripper_sign_agreement": float(np.mean(gripper_ok))}
+    if mover is not None:
+        mover.close()
     if swap:
         result["swapped_keys"] = sorted(swap)
+        result["swap"] = "objects moved, re-rendered" if moving else "another window's inputs"
         result["position_error_swapped_m"] = float(np.mean(swapped))
     if progress:  # a policy with a progress head, on a dataset with progress labels
         label, predicted_progress = np.asarray(progress).T
@@ -152,7 +209,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--swap", default="",
                         help="KEY,... or 'scene': also score each window with these observation "
                              "keys taken from another demonstration's window (does the policy "
-                             "use them?)")
+                             "use them?); 'objects': its own frames re-rendered with the "
+                             "objects where another window's were (images: the same robot)")
     parser.add_argument("--policy-arg", action="append", default=[],
                         help="KEY=VALUE for the policy factory, as in comani evaluate")
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
@@ -181,7 +239,9 @@ def main(argv: list[str] | None = None) -> int:
           f"(hold the TCP: {100 * result['hold_error_m']:.1f} cm), gripper sign agreement "
           f"{100 * result['gripper_sign_agreement']:.0f}% over {result['windows']} windows")
     if swap:
-        print(f"with {', '.join(result['swapped_keys'])} from another demonstration: "
+        where = ("re-rendered with another demonstration's object placements" if
+                 "objects" in swap else "from another demonstration")
+        print(f"with {', '.join(result['swapped_keys'])} {where}: "
               f"{100 * result['position_error_swapped_m']:.1f} cm")
     if "progress_mae" in result:
         print(f"progress head: mean absolute error {result['progress_mae']:.3f} against the "

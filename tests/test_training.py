@@ -330,6 +330,61 @@ def test_open_loop_swap_tells_an_input_the_policy_reads_from_one_it_ignores(
         open_loop(HoldIgnoringPoints(), act_file, windows=2, history=3, stride=2, swap=["rgb"])
 
 
+@pytest.mark.sim
+def test_open_loop_swap_objects_moves_the_objects_and_keeps_the_robot(tmp_path: Path) -> None:
+    """``--swap objects``: a window's own states with another demo's object placements,
+    re-rendered. Two reset scenes (the robot at home in both): scene 0 with scene 2's objects
+    renders as scene 2 does, and a policy aiming at the patient's points now misses the
+    demonstrated targets by about the distance between the two bowls (0.5 m)."""
+    pytest.importorskip("mujoco")
+    import sys
+
+    from comani.datagen.hdf5 import OBJECT_NAMES, DatasetWriter, Demo
+    from comani.datagen.observations import render_observations
+    from comani.sim.env import make_env
+    from comani.tasks import Entity, PaperIndex, Suite, get_task
+    from tests.test_hdf5 import make_demo
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from open_loop import ObjectSwap, open_loop
+
+    task = get_task(Suite.MOD, PaperIndex(Suite.MOD, 0))  # the bowl onto the stove
+    length, keys = 4, ("rgb", "patient_points", "cam_extrinsics")
+    env_args = {"env_name": "CoMani-mod", "type": 1,
+                "env_kwargs": {"suite": "mod", "control": "absolute", "image_size": 32}}
+    path = tmp_path / "mod.hdf5"
+    with make_env("mod", image_size=32) as env, DatasetWriter(
+            path, env_args=env_args, suite="mod", scene_set_version="t") as writer:
+        for init in (0, 2):
+            env.reset(task, init)
+            states = np.stack([env.get_state()] * length)
+            base = make_demo(task_index=0, length=length, seed=init)
+            obs = {**base.obs, **render_observations(env, states, keys)}
+            obs["object_poses"] = np.stack([np.concatenate(
+                [env.entity_pose(Entity(n)).pos, env.entity_pose(Entity(n)).quat])
+                for n in OBJECT_NAMES]).astype(np.float32)[None].repeat(length, 0)
+            actions = np.zeros((length, 7), np.float32)
+            actions[:, :3] = env.entity_pose(Entity.BOWL).pos  # where the demo goes: the bowl
+            writer.add(Demo(actions=actions, states=states, obs=obs, meta=base.meta,
+                            model_file=env.model_xml()))
+    dataset = WindowDataset(path, obs_keys=list(keys), n_obs=2, obs_stride=1)
+    first, second = dataset[0], dataset[dataset.item_of(1, 0)]
+    mover = ObjectSwap(path, ["rgb"])
+    try:
+        moved = mover.frames(dataset, first, second, task.subtasks[0])
+    finally:
+        mover.close()
+    assert not np.array_equal(first["obs"]["rgb"], second["obs"]["rgb"])
+    np.testing.assert_array_equal(moved["rgb"], second["obs"]["rgb"])  # the robot unchanged
+    result = open_loop(_AimAtPatient(), path, windows=4, history=2, stride=1,
+                       swap=["objects"])
+    assert result["swapped_keys"] == ["patient_points"]
+    assert result["position_error_swapped_m"] > result["position_error_m"] + 0.3
+    with pytest.raises(SystemExit, match="give it alone"):
+        open_loop(_AimAtPatient(), path, windows=1, history=2, stride=1,
+                  swap=["objects", "eef_pos"])
+
+
 # -- object following near the grasp (benchmarks/object_following.py) ------------------------
 
 class _AimAtPatient(_HoldPolicy):
