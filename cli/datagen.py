@@ -103,7 +103,8 @@ def generate(
         ),
     ] = False,
     obs: Annotated[
-        str, typer.Option("--obs", help="Extra observations: rgb,depth,scene_points.")
+        str, typer.Option("--obs", help="Extra observations: rgb (the reference camera), "
+                          "front_rgb, wrist_rgb, depth, scene_points.")
     ] = "",
     source: Annotated[
         Path | None,
@@ -340,8 +341,9 @@ def verify(
 def add_obs(
     path: Annotated[Path, typer.Argument(help="Dataset HDF5 file (left unchanged).")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Where to write the copy.")],
-    obs: Annotated[str, typer.Option("--obs", help="Keys to render: rgb,depth,scene_points.")
-                   ] = "",
+    obs: Annotated[str, typer.Option("--obs", help="Keys to render: rgb (the reference camera), "
+                                     "front_rgb, wrist_rgb (ACT's and DP's cameras), depth, "
+                                     "scene_points.")] = "",
     point_mode: Annotated[
         str | None,
         typer.Option("--point-mode", help="Re-perceive patient/target points: sample, or track "

@@ -92,6 +92,13 @@ ACTION_DIM = 7
 POINT_MODES = ("sample", "track")
 DEFAULT_POINT_MODE = "sample"
 
+#: Per-camera RGB images, key -> view (``comani.sim.perception_spec.CAMERA_ALIASES``): the
+#: front camera facing the robot and the wrist camera, the pair LIBERO and robomimic give image
+#: policies (agentview + eye-in-hand). ``rgb`` is the reference (shoulder) camera's image.
+VIEW_RGB_KEYS = {"front_rgb": "front", "wrist_rgb": "wrist"}
+#: Every RGB image key a policy may read.
+RGB_KEYS = frozenset({"rgb", *VIEW_RGB_KEYS})
+
 #: The robot's own state: every policy gets it.
 PROPRIO_KEYS = frozenset({"eef_pos", "eef_quat", "gripper_opening", "joint_pos"})
 #: The simulator's truth about the scene: only for a policy that declares it (the run is then

@@ -114,10 +114,15 @@ def subtask_from_dict(data: Mapping[str, Any], instruction: str) -> Subtask:
                    if atomic is not None else None)
 
 
+#: The cameras openpi's LIBERO example reads (agentview and wrist).
+OPENPI_IMAGE_KEYS = ("front_rgb", "wrist_rgb")
+
+
 def to_openpi_obs(obs: Mapping[str, Any], prompt: str) -> dict[str, Any]:
     """CoMani observation -> openpi's LIBERO example keys.
 
-    ``observation/image`` is the default camera's RGB, ``observation/state`` is TCP position (3),
+    ``observation/image`` is the front camera's RGB (LIBERO's agentview),
+    ``observation/wrist_image`` the wrist camera's, ``observation/state`` is TCP position (3),
     TCP axis-angle (3) and fingertip distance (1). A server fine-tuned on other keys needs its
     own mapping: subclass :class:`RemotePolicy` and override ``encode_obs``.
     """
@@ -126,7 +131,8 @@ def to_openpi_obs(obs: Mapping[str, Any], prompt: str) -> dict[str, Any]:
     state = np.concatenate([np.asarray(obs["eef_pos"], float),
                             quat_to_rotvec(np.asarray(obs["eef_quat"], float)),
                             np.asarray(obs["gripper_opening"], float).reshape(1)])
-    return {"observation/image": np.asarray(obs["rgb"], np.uint8),
+    return {"observation/image": np.asarray(obs["front_rgb"], np.uint8),
+            "observation/wrist_image": np.asarray(obs["wrist_rgb"], np.uint8),
             "observation/state": state.astype(np.float32), "prompt": prompt}
 
 
@@ -152,8 +158,8 @@ class RemotePolicy:
         self._connection: ExitStack | None = None
         self._ws: Any = None
         self.metadata: dict[str, Any] = self._open()
-        # openpi's LIBERO inputs always include the camera image
-        needed = {"rgb"} if variant == "openpi" else set()
+        # openpi's LIBERO inputs always include the two camera images
+        needed = set(OPENPI_IMAGE_KEYS) if variant == "openpi" else set()
         self.observation_keys = frozenset(self.metadata.get("observation_keys", ())) | needed
         self.control: str = self.metadata.get("control",
                                               "delta" if variant == "openpi" else "absolute")

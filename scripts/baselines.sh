@@ -17,7 +17,7 @@
 # evaluated from the exported copy, so a committed run re-runs from a clone. Each stage resumes:
 # rerun the same command after an interruption. The file each baseline reads:
 #   point_bridge, cbf           datasets/SUITE.hdf5 (entity points, as generated)
-#   dp3, act, diffusion_policy  datasets/SUITE-rgb-points.hdf5 (rgb 128² + scene points, `data`)
+#   dp3, act, diffusion_policy  datasets/SUITE-rgb-points.hdf5 (front + wrist rgb 128², scene points, `data`)
 #   point_policy                datasets/SUITE-tracks.hdf5 (entity points as tracks, `data`)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -51,7 +51,7 @@ data)
     mkdir -p runs/train
     kinds=${1:-"rgb-points tracks"}
     case " $kinds " in *" rgb-points "*)
-        [ -f "$(data_of dp3)" ] || /usr/bin/time -v $COMANI dataset add-obs "$DATA" --obs rgb,scene_points \
+        [ -f "$(data_of dp3)" ] || /usr/bin/time -v $COMANI dataset add-obs "$DATA" --obs front_rgb,wrist_rgb,scene_points \
             --workers 2 --out "$(data_of dp3)" 2>&1 | tee "runs/train/add-obs-$SUITE-rgb-points.log" ;;
     esac
     case " $kinds " in *" tracks "*)

@@ -92,8 +92,9 @@ def _write_dataset(path: Path, demos: int = 2, length: int = T, image: int = 32,
             obs["patient_points"] = rng.normal(0, 0.05, (length, 32, 3))
             obs["target_points"] = rng.normal(0, 0.05, (length, 32, 3))
             obs["progress"] = s[:, 0].astype(np.float32)
-            obs.create_dataset("rgb", data=rng.integers(0, 255, (length, image, image, 3),
-                                                         dtype=np.uint8), compression="lzf")
+            for key in ("rgb", "front_rgb", "wrist_rgb"):
+                obs.create_dataset(key, compression="lzf", data=rng.integers(
+                    0, 255, (length, image, image, 3), dtype=np.uint8))
             obs.create_dataset("scene_points", compression="lzf", data=rng.normal(
                 0, 0.2, (length, points, 3)).astype(np.float32))
             names.append(f"demo_{i}".encode())
@@ -247,6 +248,26 @@ def test_predicts_finite_chunks_of_the_right_shape(name: str, dataset_path: Path
     assert actions.shape == (len(batch["task"]["instruction"]), 10, 7)
     assert np.isfinite(actions).all()
     assert np.all(np.abs(actions[..., 6]) <= 1.0)
+
+
+@pytest.mark.parametrize("name", ["act", "diffusion_policy"])
+def test_image_baselines_see_the_front_and_the_wrist_camera(name: str,
+                                                            dataset_path: Path) -> None:
+    """Each of the two cameras changes the chunk; the reference camera's ``rgb`` is not read."""
+    from policies.baselines.base import IMAGE_KEYS
+
+    model, batch = _model_and_batch(name, dataset_path)
+    model.eval()
+    assert model.observation_keys >= set(IMAGE_KEYS) and "rgb" not in model.observation_keys
+
+    def chunk(obs: dict) -> np.ndarray:
+        generator = torch.Generator().manual_seed(0)  # the diffusion draws alike each time
+        return model.predict_actions({**batch, "obs": obs}, generator=generator)
+
+    plain = chunk(batch["obs"])
+    for key in IMAGE_KEYS:
+        other = {**batch["obs"], key: batch["obs"][key].flip(0)}  # another sample's image
+        assert not np.allclose(chunk(other), plain), key
 
 
 @pytest.mark.parametrize("name", BASELINES)

@@ -47,7 +47,8 @@ def _add_pixels_and_cloud(path: Path) -> Path:
     with h5py.File(path, "a") as handle:
         for group in handle["data"].values():
             length = int(group.attrs["num_samples"])
-            group["obs/rgb"] = rng.integers(0, 255, (length, 32, 32, 3), dtype=np.uint8)
+            for key in ("rgb", "front_rgb", "wrist_rgb"):
+                group[f"obs/{key}"] = rng.integers(0, 255, (length, 32, 32, 3), dtype=np.uint8)
             group["obs/scene_points"] = rng.normal(0, 0.2, (length, 96, 3)).astype(np.float32)
     return path
 

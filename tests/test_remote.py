@@ -136,22 +136,25 @@ class OpenpiLikePolicy:
     def infer(self, obs: Mapping[str, Any]) -> dict[str, Any]:
         state = obs["observation/state"]
         assert obs["observation/image"].dtype == np.uint8 and state.shape == (7,)
+        assert obs["observation/wrist_image"].dtype == np.uint8
         return {"actions": np.tile(np.concatenate([state[:6], [1.0]]), (4, 1))}
 
 
 def test_openpi_variant_sends_libero_keys_and_no_reset() -> None:
     obs = {"eef_pos": np.array([0.1, 0.2, 0.3]), "eef_quat": np.array([1.0, 0, 0, 0]),
-           "gripper_opening": np.array([0.04]), "rgb": np.zeros((8, 8, 3), np.uint8)}
+           "gripper_opening": np.array([0.04]), "front_rgb": np.zeros((8, 8, 3), np.uint8),
+           "wrist_rgb": np.ones((8, 8, 3), np.uint8)}
     mapped = to_openpi_obs(obs, "Put the bowl on the plate.")
     assert np.allclose(mapped["observation/state"], [0.1, 0.2, 0.3, 0, 0, 0, 0.04])
     assert mapped["prompt"] == "Put the bowl on the plate."
+    assert mapped["observation/image"].max() == 0 and mapped["observation/wrist_image"].min() == 1
     with PolicyServer(OpenpiLikePolicy(), port=0) as running:
         client = RemotePolicy(f"ws://127.0.0.1:{running.port}", variant="openpi")
         client.reset(TASK.instruction, TASK.subtasks[0])
         out = client.infer(obs)
         assert out["actions"].shape == (4, 7)
         assert np.allclose(out["actions"][0, :3], [0.1, 0.2, 0.3])
-        assert client.observation_keys == {"rgb"}  # the image is always needed
+        assert client.observation_keys == {"front_rgb", "wrist_rgb"}  # always needed
 
 
 # ------------------------------------------------------------------ issue 16: wire robustness

@@ -151,6 +151,21 @@ def test_observation_has_proprio_and_only_what_is_asked(env):
         env.set_observation_keys({"rgbd"})
 
 
+def test_the_image_policies_cameras_are_observations_of_their_own(env):
+    """``front_rgb`` / ``wrist_rgb``: the front and wrist cameras' images (what ACT and
+    Diffusion Policy see), beside the reference camera's ``rgb``."""
+    from comani.protocol import VIEW_RGB_KEYS
+
+    env.reset(suite_tasks("mod")[0], 0)
+    obs = env.observe({"rgb", *VIEW_RGB_KEYS})
+    for key, view in VIEW_RGB_KEYS.items():
+        assert obs[key].shape == (128, 128, 3) and obs[key].dtype == np.uint8
+        np.testing.assert_array_equal(obs[key], env.cameras.render(frozenset({"rgb"}),
+                                                                   camera=view).rgb)
+        assert not np.array_equal(obs[key], obs["rgb"])
+    assert not np.array_equal(obs["front_rgb"], obs["wrist_rgb"])
+
+
 def test_contacts_and_world_state_round_trip(env):
     env.reset(suite_tasks("mod")[0], 0)
     world = env.world_state()

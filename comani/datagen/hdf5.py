@@ -31,6 +31,7 @@ import h5py
 import numpy as np
 
 from comani.errors import CoManiError
+from comani.protocol import RGB_KEYS
 from comani.tasks import SCENE_OBJECTS, PaperIndex, Suite, Task, get_task
 
 #: Bumped whenever the layout changes incompatibly.
@@ -53,11 +54,11 @@ REQUIRED_OBS: dict[str, tuple[int, ...]] = {
 #: Row order of ``obs/object_poses`` (also written to the file's ``comani`` attribute).
 OBJECT_NAMES = tuple(e.value for e in SCENE_OBJECTS)
 #: Observation keys written only when asked for (they are large).
-OPTIONAL_OBS = ("rgb", "depth", "scene_points")
+OPTIONAL_OBS = ("rgb", "front_rgb", "wrist_rgb", "depth", "scene_points")
 #: Keys of each demo's ``comani`` attribute.
 DEMO_META_KEYS = ("suite", "paper_index", "code_id", "instruction", "subtask", "init_index",
                   "source_demo", "subtask_boundaries", "seed")
-_COMPRESSED = {"rgb", "depth", "scene_points"}
+_COMPRESSED = set(OPTIONAL_OBS)
 
 
 class DatasetError(CoManiError, ValueError):
@@ -306,7 +307,7 @@ class DatasetWriter:
 def _stored(key: str, value: np.ndarray) -> np.ndarray:
     """Observations are stored as float32 (images as uint8): half the size, ample precision."""
     value = np.asarray(value)
-    if key == "rgb":
+    if key in RGB_KEYS:
         return value.astype(np.uint8)
     return value.astype(np.float32) if value.dtype.kind == "f" else value
 

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from comani.datagen.hdf5 import DatasetError, open_dataset
+from comani.protocol import RGB_KEYS
 from comani.sim.robosuite_model import CONTROL_HZ
 
 CODEBASE_VERSION = "v3.0"
@@ -48,7 +49,7 @@ def _vector(dim: int, dtype: str = "float32") -> dict[str, Any]:
 def _exported_keys(obs: dict[str, np.ndarray]) -> list[str]:
     """Fixed-size numeric observations other than the state (images are left out)."""
     return sorted(k for k, v in obs.items()
-                  if k not in (*STATE_KEYS, "progress", "rgb", "depth") and v.ndim >= 2
+                  if k not in (*STATE_KEYS, *RGB_KEYS, "progress", "depth") and v.ndim >= 2
                   and np.issubdtype(v.dtype, np.number))
 
 

@@ -25,7 +25,7 @@ import numpy as np
 from comani.errors import CoManiValueError
 from comani.evaluation.errors import InfrastructureError
 from comani.evaluation.stepwise import PolicyCall, Stepwise, drive
-from comani.protocol import STATE_KEYS, PolicyOutputError, validate_output
+from comani.protocol import RGB_KEYS, STATE_KEYS, VIEW_RGB_KEYS, PolicyOutputError, validate_output
 from comani.sim.state import Pose, WorldState
 from comani.tasks import SCENE_OBJECTS, Entity, Subtask, Task
 
@@ -35,7 +35,8 @@ DEFAULT_STEPS = 6  # reach 0.3 m: about half the episodes succeed
 IDENTITY_QUAT = np.array([1.0, 0.0, 0.0, 0.0])
 #: The keys the real env can add (comani.sim.env.CAMERA_KEYS; not imported: that loads MuJoCo).
 CAMERA_KEYS = frozenset({"rgb", "depth", "segmentation", "actor_points", "patient_points",
-                         "target_points", "scene_points", "cam_extrinsics", "cam_intrinsics"})
+                         "target_points", "scene_points", "cam_extrinsics", "cam_intrinsics",
+                         *VIEW_RGB_KEYS})
 
 
 class FakeEnv:
@@ -59,7 +60,7 @@ class FakeEnv:
         if unknown:  # as the real env does
             raise CoManiValueError(f"unknown observation keys {sorted(unknown)}; available: "
                                    f"{sorted(CAMERA_KEYS)}")
-        self.camera = self.camera or "rgb" in keys
+        self.camera = self.camera or bool(RGB_KEYS & frozenset(keys))
 
     def reset(self, task: Task, init_index: int) -> dict[str, Any]:
         self.episodes += 1
@@ -92,7 +93,8 @@ class FakeEnv:
         }
         if self.camera:
             shade = int(np.clip(128 + 400 * self.eef[0], 0, 255))
-            obs["rgb"] = np.full((self.image_size, self.image_size, 3), shade, np.uint8)
+            for key in RGB_KEYS:
+                obs[key] = np.full((self.image_size, self.image_size, 3), shade, np.uint8)
             obs["patient_points"] = np.repeat(self.objects[Entity.BOWL][None], 4, axis=0)
         return obs
 

@@ -27,7 +27,7 @@ import mujoco
 import numpy as np
 
 from comani.errors import CoManiValueError
-from comani.protocol import ACTION_DIM, STATE_KEYS
+from comani.protocol import ACTION_DIM, STATE_KEYS, VIEW_RGB_KEYS
 from comani.sim.camera import Cameras
 from comani.sim.controller import OperationalSpaceController
 from comani.sim.model_index import (
@@ -60,7 +60,7 @@ MAX_OPENING = 0.08
 #: Keys the env can add on request (everything else is proprioceptive and always present).
 CAMERA_KEYS = frozenset(
     {"rgb", "depth", "segmentation", "actor_points", "patient_points", "target_points",
-     "scene_points", "cam_extrinsics", "cam_intrinsics"}
+     "scene_points", "cam_extrinsics", "cam_intrinsics", *VIEW_RGB_KEYS}
 )
 #: Contact labels worth reporting (unlabelled geoms are left out). "robot" (arm, hand and palm
 #: links) counts: an object resting against the palm is not released.

@@ -44,6 +44,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from comani.protocol import VIEW_RGB_KEYS
 from comani.sim.camera import CAMERA_ALIASES, CameraModel, FrameSource, RenderedFrame
 from comani.sim.gripper_keypoints import gripper_keypoints
 from comani.sim.model_index import OWNER_ID
@@ -465,6 +466,8 @@ class Perception:
                                             geometry, subtask, rng))
         if "scene_points" in keys:
             out["scene_points"] = self.scene_cloud(frame, rng)
+        for key in sorted(keys & VIEW_RGB_KEYS.keys()):  # the image policies' cameras
+            out[key] = cameras.render(frozenset({"rgb"}), camera=VIEW_RGB_KEYS[key]).rgb
         return out
 
     def _model_views(self) -> list[str]:

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from comani.errors import CoManiValueError
-from comani.protocol import ACTION_DIM
+from comani.protocol import ACTION_DIM, RGB_KEYS
 from comani.sim.rotations import matrix_to_rotvec
 from comani.tasks.registry import Subtask
 from policies.baselines.action_space import (
@@ -303,7 +303,13 @@ class DiffusionBaselineModel(BaselineModel):
 # --------------------------------------------------------------------------------------------
 
 #: Observation keys read lazily from the HDF5 file (too large to hold every frame in RAM).
-LAZY_KEYS = frozenset({"rgb", "depth", "scene_points"})
+#: The cameras the image baselines (ACT, Diffusion Policy) see: the front camera facing the
+#: robot and the wrist camera, as LIBERO and robomimic give image policies (agentview +
+#: eye-in-hand). The reference (shoulder) camera alone hides the patient behind the arm at
+#: most grasps (docs/sim.md), which would handicap them against the entity-point policies,
+#: whose points come from these same two views.
+IMAGE_KEYS = ("front_rgb", "wrist_rgb")
+LAZY_KEYS = frozenset({*RGB_KEYS, "depth", "scene_points"})
 
 
 def instruction_vocabulary() -> list[str]:

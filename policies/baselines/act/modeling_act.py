@@ -4,7 +4,9 @@ Training encodes the ground-truth chunk (with proprio) into a latent style varia
 policy decoder attends over [z, proprio, instruction, image-feature tokens] and emits the chunk
 from learned queries; inference uses ``z = 0``. As the paper adapts it, the frozen embedding of
 the full instruction is projected into one extra encoder token. L1 reconstruction + weighted KL,
-as in ACT. Images go through the small from-scratch CNN of :mod:`policies.common.vision`.
+as in ACT. Each camera's image (``IMAGE_KEYS``: front and wrist) goes through one shared
+small from-scratch CNN of :mod:`policies.common.vision`; their feature maps become image tokens
+side by side, each with the 2-D sine positions and a learned embedding of its camera.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from torch import nn
 
 from policies.baselines.act.configuration_act import ACTConfig
 from policies.baselines.base import (
+    IMAGE_KEYS,
     MODEL_ACTION_DIM,
     PROPRIO_DIM,
     PROPRIO_KEYS,
@@ -50,7 +53,9 @@ def _encoder(cfg: ACTConfig, layers: int) -> nn.TransformerEncoder:
 
 
 class ACTModel(BaselineModel):
-    observation_keys = frozenset({"rgb", *PROPRIO_KEYS})
+    observation_keys = frozenset({*IMAGE_KEYS, *PROPRIO_KEYS})
+    #: 2: two cameras (front + wrist) instead of the shoulder camera's ``rgb``.
+    code_version = 2
 
     def __init__(self, config: ACTConfig, normalizer: Normalizer,
                  embeddings: EmbeddingCache) -> None:
@@ -66,6 +71,7 @@ class ACTModel(BaselineModel):
         # policy: [z, proprio, language, image tokens] -> encoder -> decoder(queries)
         self.image_encoder = ImageEncoder(config.image_widths)
         self.image_project = nn.Conv2d(self.image_encoder.channels, d, 1)
+        self.camera_embedding = nn.Parameter(torch.randn(len(IMAGE_KEYS), d) * 0.02)
         self.latent_project = nn.Linear(config.latent_dim, d)
         self.proprio_project = nn.Linear(PROPRIO_DIM, d)
         self.language_project = nn.Linear(config.language_dim, d)
@@ -87,16 +93,20 @@ class ACTModel(BaselineModel):
 
     def decode_chunk(self, batch: Mapping[str, Any], latent: torch.Tensor) -> torch.Tensor:
         obs = last_frames(batch["obs"], 1)
-        images = images_to_tensor(obs["rgb"][:, 0].to(self.device))
-        if self.training:
-            images = random_shift(images, self.config.augment_shift)
-        fmap = self.image_project(self.image_encoder.feature_map(images))  # (B, d, h, w)
-        b, d, h, w = fmap.shape
-        image_tokens = fmap.flatten(2).transpose(1, 2) + sine_positions_2d(h, w, d, self.device)
+        image_tokens = []
+        for camera, key in enumerate(IMAGE_KEYS):
+            images = images_to_tensor(obs[key][:, 0].to(self.device))
+            if self.training:
+                images = random_shift(images, self.config.augment_shift)
+            fmap = self.image_project(self.image_encoder.feature_map(images))  # (B, d, h, w)
+            b, d, h, w = fmap.shape
+            image_tokens.append(fmap.flatten(2).transpose(1, 2)
+                                + sine_positions_2d(h, w, d, self.device)
+                                + self.camera_embedding[camera])
         proprio = self.proprio(batch["obs"])[:, -1]
         extra = torch.stack([self.latent_project(latent), self.proprio_project(proprio),
                              self.language_project(self.language(batch))], dim=1)
-        memory = self.encoder(torch.cat([extra + self.token_positions, image_tokens], dim=1))
+        memory = self.encoder(torch.cat([extra + self.token_positions, *image_tokens], dim=1))
         out = self.decoder(self.queries.expand(b, -1, -1), memory)
         return self.action_head(out)
 
