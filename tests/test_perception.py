@@ -408,6 +408,34 @@ def test_scene_points_are_cropped_to_the_workspace(env):
 
 
 @pytest.mark.sim
+def test_scene_points_are_fused_from_the_perception_views(env):
+    """DP3's cloud comes from the views the entity points come from (front + wrist), in the
+    reference frame: it holds surfaces the reference camera cannot see, which a cloud of the
+    reference view alone never does."""
+    from comani.sim.perception import perception_from_spec
+    from comani.sim.perception_spec import parse_perception
+
+    def hidden_from_the_reference(spec: str) -> float:
+        env.set_perception(perception_from_spec(parse_perception(spec)))
+        try:
+            env.reset(suite_tasks("mod")[0], 0)
+            obs = env.observe({"scene_points", "depth", "cam_intrinsics"})
+        finally:
+            env.set_perception(perception_from_spec(parse_perception(None)))
+        points, depth, k = obs["scene_points"], obs["depth"], obs["cam_intrinsics"]
+        u = np.round(k[0, 0] * points[:, 0] / points[:, 2] + k[0, 2]).astype(int)
+        v = np.round(k[1, 1] * points[:, 1] / points[:, 2] + k[1, 2]).astype(int)
+        h, w = depth.shape
+        seen = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        behind = np.zeros(len(points), bool)
+        behind[seen] = points[seen, 2] > depth[v[seen], u[seen]] + 0.02
+        return float(np.mean(behind | ~seen))
+
+    assert hidden_from_the_reference("shoulder") < 0.03  # pixel rounding at edges
+    assert hidden_from_the_reference("oracle") > 0.1
+
+
+@pytest.mark.sim
 def test_points_are_reproducible_per_seed_and_initial_state(env):
     task = suite_tasks("mod")[0]
     env.reset(task, 1)

@@ -38,7 +38,7 @@ The locator is pluggable (a learned segmenter); :class:`NoisyOracleLocator`,
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
@@ -377,29 +377,37 @@ class Perception:
                                       world_state.gripper_opening)
         return camera.world_to_camera(keypoints)
 
-    def scene_cloud(self, frame: RenderedFrame, rng: np.random.Generator) -> np.ndarray:
-        """(scene_points, 3) camera-frame points of everything inside the workspace box."""
-        cam_points = frame.camera.back_project(frame.depth)
-        finite = np.isfinite(cam_points[:, 2])
-        cam_points = cam_points[finite]
-        world = frame.camera.camera_to_world(cam_points)
-        inside = np.all((world >= WORKSPACE_LOW) & (world <= WORKSPACE_HIGH), axis=1)
-        cam_points = cam_points[inside]
-        if len(cam_points) == 0:
+    def scene_cloud(self, frames: Sequence[RenderedFrame], reference: CameraModel,
+                    rng: np.random.Generator) -> np.ndarray:
+        """(scene_points, 3) reference-camera points of everything inside the workspace box,
+        fused from ``frames`` (the perception's views: the same cameras the entity points come
+        from; the reference camera alone shows the patient in a few pixels, if at all, behind
+        the arm at most grasps)."""
+        clouds = []
+        for frame in frames:
+            cam_points = frame.camera.back_project(frame.depth)
+            world = frame.camera.camera_to_world(cam_points[np.isfinite(cam_points[:, 2])])
+            clouds.append(world[np.all((world >= WORKSPACE_LOW) & (world <= WORKSPACE_HIGH),
+                                       axis=1)])
+        world = np.concatenate(clouds) if clouds else np.zeros((0, 3))
+        if len(world) == 0:
             return np.zeros((self.scene_points, 3))
-        chosen = rng.choice(len(cam_points), self.scene_points,
-                            replace=len(cam_points) < self.scene_points)
-        return cam_points[chosen]
+        chosen = rng.choice(len(world), self.scene_points,
+                            replace=len(world) < self.scene_points)
+        return reference.world_to_camera(world[chosen])
 
     # ---------------------------------------------------------------- observations
     def role_points(self, cameras: FrameSource, keys: frozenset[str], reference: RenderedFrame,
                     world: WorldState, geometry: Mapping[Entity, EntityGeometry],
-                    subtask: Subtask | None, rng: np.random.Generator) -> dict[str, np.ndarray]:
-        """``patient_points`` / ``target_points`` among ``keys``, perceived now."""
+                    subtask: Subtask | None, rng: np.random.Generator,
+                    frames: list[RenderedFrame] | None = None) -> dict[str, np.ndarray]:
+        """``patient_points`` / ``target_points`` among ``keys``, perceived now (``frames``:
+        the views' renders when the caller has them)."""
         if subtask is None:
             raise RuntimeError("patient/target points need a subtask: call env.reset(task, k) "
                                "or env.set_subtask(subtask) first")
-        frames = self._view_frames(cameras, reference)
+        if frames is None:
+            frames = self._view_frames(cameras, reference)
         out: dict[str, np.ndarray] = {}
         if "patient_points" in keys:
             out["patient_points"] = self.entity_points(
@@ -414,10 +422,11 @@ class Perception:
                     rng)
         return out
 
-    def _view_frames(self, cameras: FrameSource, reference: RenderedFrame
-                     ) -> list[RenderedFrame]:
-        """One depth + mask render per view (the reference render is reused when it has them)."""
-        needs = frozenset({"depth"}) | frozenset(self.locator.needs)
+    def _view_frames(self, cameras: FrameSource, reference: RenderedFrame,
+                     masks: bool = True) -> list[RenderedFrame]:
+        """One depth (+ mask, for the entities) render per view (the reference render is reused
+        when it has them)."""
+        needs = frozenset({"depth"}) | (frozenset(self.locator.needs) if masks else frozenset())
         reusable = all(getattr(reference, image) is not None for image in needs)
         return [reference if reusable and view == DEFAULT_CAMERA
                 else cameras.render(needs, camera=view, mesh_tolerance=self.mesh_tolerance)
@@ -441,8 +450,6 @@ class Perception:
         images = set(keys & _IMAGE_KEYS)
         if keys & _POINT_KEYS and DEFAULT_CAMERA in self._model_views():
             images |= {"depth"} | set(self.locator.needs)
-        elif "scene_points" in keys:
-            images |= {"depth"}
         frame = cameras.render(frozenset(images), camera=DEFAULT_CAMERA,
                                mesh_tolerance=self.mesh_tolerance)
         rng = self.step_rng(world.step)
@@ -457,15 +464,19 @@ class Perception:
             out["cam_extrinsics"] = frame.camera.extrinsics.copy()
         if "actor_points" in keys:
             out["actor_points"] = self.actor_points(world, frame.camera)
+        views: list[RenderedFrame] | None = None  # rendered once for entities and scene
         if keys & _ENTITY_KEYS:
             if self._delayed is not None:
                 out.update({k: v for k, v in self._delayed.items() if k in keys})
                 self._delayed = None
             else:
+                views = self._view_frames(cameras, frame)
                 out.update(self.role_points(cameras, keys & _ENTITY_KEYS, frame, world,
-                                            geometry, subtask, rng))
+                                            geometry, subtask, rng, views))
         if "scene_points" in keys:
-            out["scene_points"] = self.scene_cloud(frame, rng)
+            if views is None:
+                views = self._view_frames(cameras, frame, masks=False)
+            out["scene_points"] = self.scene_cloud(views, frame.camera, rng)
         for key in sorted(keys & VIEW_RGB_KEYS.keys()):  # the image policies' cameras
             out[key] = cameras.render(frozenset({"rgb"}), camera=VIEW_RGB_KEYS[key]).rgb
         return out

@@ -55,6 +55,8 @@ def subsample_points(points: torch.Tensor, count: int, training: bool) -> torch.
 
 class DP3Model(DiffusionBaselineModel):
     observation_keys = frozenset({"scene_points", *PROPRIO_KEYS})
+    #: 2: the cloud is fused from the front and wrist cameras (was the shoulder camera's alone).
+    code_version = 2
 
     def __init__(self, config: DP3Config, normalizer: Normalizer,
                  embeddings: EmbeddingCache) -> None:
