@@ -131,7 +131,7 @@ def _source(path, states, xml, demos: int = 1, image_size: int = 32):
     return path
 
 
-KEYS = ("rgb", "depth", "scene_points")
+KEYS = ("rgb", "front_rgb", "wrist_rgb", "depth", "scene_points")
 
 
 @pytest.mark.sim
@@ -160,7 +160,7 @@ def test_add_obs_arrays_equal_what_the_evaluators_observe_gives(tmp_path):
             expected = env.observe(KEYS)
             for key in KEYS:
                 want = np.asarray(expected[key])
-                want = want if key == "rgb" else want.astype(np.float32)
+                want = want if key.endswith("rgb") else want.astype(np.float32)
                 np.testing.assert_array_equal(added[key][t], want, err_msg=f"{key} at {t}")
     assert len({added["scene_points"][t].tobytes() for t in range(4)}) == 4  # per-step draws
 

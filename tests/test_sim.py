@@ -164,6 +164,10 @@ def test_the_image_policies_cameras_are_observations_of_their_own(env):
                                                                    camera=view).rgb)
         assert not np.array_equal(obs[key], obs["rgb"])
     assert not np.array_equal(obs["front_rgb"], obs["wrist_rgb"])
+    # drawn in one pass with the views' depth for the points: the same images
+    together = env.observe({*VIEW_RGB_KEYS, "scene_points", "patient_points"})
+    for key in VIEW_RGB_KEYS:
+        np.testing.assert_array_equal(together[key], obs[key])
 
 
 def test_contacts_and_world_state_round_trip(env):

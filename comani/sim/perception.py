@@ -423,14 +423,18 @@ class Perception:
         return out
 
     def _view_frames(self, cameras: FrameSource, reference: RenderedFrame,
-                     masks: bool = True) -> list[RenderedFrame]:
-        """One depth (+ mask, for the entities) render per view (the reference render is reused
-        when it has them)."""
+                     masks: bool = True, rgb: frozenset[str] = frozenset()
+                     ) -> list[RenderedFrame]:
+        """One depth (+ mask, for the entities; + RGB for the model views in ``rgb``) render per
+        view, in :meth:`_model_views` order (the reference render is reused when it has them)."""
         needs = frozenset({"depth"}) | (frozenset(self.locator.needs) if masks else frozenset())
-        reusable = all(getattr(reference, image) is not None for image in needs)
-        return [reference if reusable and view == DEFAULT_CAMERA
-                else cameras.render(needs, camera=view, mesh_tolerance=self.mesh_tolerance)
-                for view in self._model_views()]
+        frames = []
+        for view in self._model_views():
+            wanted = needs | ({"rgb"} if view in rgb else frozenset())
+            reusable = all(getattr(reference, image) is not None for image in wanted)
+            frames.append(reference if reusable and view == DEFAULT_CAMERA else cameras.render(
+                wanted, camera=view, mesh_tolerance=self.mesh_tolerance))
+        return frames
 
     def capture(self, cameras: FrameSource, world: WorldState,
                 geometry: Mapping[Entity, EntityGeometry], subtask: Subtask | None) -> None:
@@ -464,21 +468,28 @@ class Perception:
             out["cam_extrinsics"] = frame.camera.extrinsics.copy()
         if "actor_points" in keys:
             out["actor_points"] = self.actor_points(world, frame.camera)
-        views: list[RenderedFrame] | None = None  # rendered once for entities and scene
+        # each view rendered once for the entities, the scene and the image policies' cameras
+        # (RGB joins the depth draw unless depth comes from decimated meshes, which RGB cannot)
+        rgb_keys = {CAMERA_ALIASES[VIEW_RGB_KEYS[k]]: k for k in keys & VIEW_RGB_KEYS.keys()}
+        merged = frozenset(rgb_keys) if not self.mesh_tolerance else frozenset()
+        views: list[RenderedFrame] | None = None
         if keys & _ENTITY_KEYS:
             if self._delayed is not None:
                 out.update({k: v for k, v in self._delayed.items() if k in keys})
                 self._delayed = None
             else:
-                views = self._view_frames(cameras, frame)
+                views = self._view_frames(cameras, frame, rgb=merged)
                 out.update(self.role_points(cameras, keys & _ENTITY_KEYS, frame, world,
                                             geometry, subtask, rng, views))
         if "scene_points" in keys:
             if views is None:
-                views = self._view_frames(cameras, frame, masks=False)
+                views = self._view_frames(cameras, frame, masks=False, rgb=merged)
             out["scene_points"] = self.scene_cloud(views, frame.camera, rng)
-        for key in sorted(keys & VIEW_RGB_KEYS.keys()):  # the image policies' cameras
-            out[key] = cameras.render(frozenset({"rgb"}), camera=VIEW_RGB_KEYS[key]).rgb
+        drawn = dict(zip(self._model_views(), views or (), strict=False))
+        for camera, key in sorted(rgb_keys.items()):
+            shot = drawn.get(camera)
+            out[key] = (shot.rgb if shot is not None and shot.rgb is not None else
+                        cameras.render(frozenset({"rgb"}), camera=camera).rgb)
         return out
 
     def _model_views(self) -> list[str]:
