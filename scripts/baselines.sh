@@ -10,7 +10,8 @@
 #   bash scripts/baselines.sh evaluate NAME...   # SUITE's ID + OOD tasks, TRIALS per task, ES, WORKERS, from the shipped copy
 #   bash scripts/baselines.sh table NAME...      # the rows beside the paper's
 #
-# SUITE=mod (default) or act picks the training data (that suite's ID demonstrations) and the
+# TIME_LIMIT=1.5h stops each training before that much wall clock with a checkpoint (rerun to
+# continue; the logs append). SUITE=mod (default) or act picks the training data (that suite's ID demonstrations) and the
 # evaluated suite; SUITE=seq evaluates the Mod models on CoMani-Seq (the paper runs Seq with the
 # Mod model; `train` and `data` refuse it). Every baseline trains with --exclude-ood-anywhere
 # (the rule the GraphPoint models follow: Mod ID 7 is Act OOD 7, Act ID 1 is Mod OOD 13) and is
@@ -68,7 +69,8 @@ train)
             [ -n "$name" ] || continue
             need "$(data_of "$name")" "run 'SUITE=$SUITE bash scripts/baselines.sh data' first"
             $COMANI train --policy "$name" --config small --data "$(data_of "$name")" \
-                --exclude-ood-anywhere --out "$(train_dir "$name")" > "$(train_dir "$name").log" 2>&1 &
+                --exclude-ood-anywhere --out "$(train_dir "$name")" ${TIME_LIMIT:+--time-limit "$TIME_LIMIT"} \
+                >> "$(train_dir "$name").log" 2>&1 &
         done
         wait
         shift $(($# < 2 ? $# : 2))  # the two just trained (or the last one)
