@@ -79,6 +79,9 @@ def test_round_trip_exact_layout(tmp_path):
         assert list(f["mask/train"][()]) == [b"demo_0"]
         assert list(f["mask/valid"][()]) == [b"demo_1"]
         assert f["data/demo_0/obs/rgb"].dtype == np.uint8
+        # one compressed chunk per frame: training reads a window's few frames at a time
+        assert f["data/demo_0/obs/rgb"].chunks == (1, 8, 8, 3)
+        assert f["data/demo_0/obs/rgb"].compression == "lzf"
     with Dataset(path) as ds:
         assert ds.check() == []
         back = ds.demo("demo_0")

@@ -267,8 +267,8 @@ class DatasetWriter:
         group.create_dataset("dones", data=np.asarray(demo.dones, dtype=np.int64))
         obs = group.create_group("obs")
         for key, value in demo.obs.items():
-            obs.create_dataset(key, data=_stored(key, value),
-                               compression="lzf" if key in _COMPRESSED else None)
+            stored = _stored(key, value)
+            obs.create_dataset(key, data=stored, **_layout(key, stored))
         self._total += demo.num_samples
         self._names.append(name)
         if valid:
@@ -302,6 +302,17 @@ class DatasetWriter:
             self.close()
         else:
             self.abort()
+
+
+def _layout(key: str, value: np.ndarray) -> dict[str, Any]:
+    """How an ``obs`` array is laid out on disk: the large ones (images, clouds) compressed in
+    one chunk per frame, since training reads a window's few frames at a time. h5py's automatic
+    chunks (26 frames x 32 x 32 x 1 for a 128² image) made reading one image decompress 48
+    chunks and 26 frames of each: a third of ACT's training step on the full Mod set."""
+    if key not in _COMPRESSED:
+        return {}
+    return {"compression": "lzf",
+            "chunks": (1, *value.shape[1:]) if value.ndim >= 2 and len(value) else True}
 
 
 def _stored(key: str, value: np.ndarray) -> np.ndarray:
