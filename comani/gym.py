@@ -30,7 +30,7 @@ import numpy as np
 from gymnasium import spaces
 
 from comani.errors import CoManiValueError
-from comani.protocol import ACTION_DIM, STATE_KEYS
+from comani.protocol import ACTION_DIM, RGB_KEYS, STATE_KEYS
 from comani.tasks.ids import PaperIndex
 from comani.tasks.registry import Subtask, Task, get_task, suite_tasks
 from comani.tasks.vocabulary import Suite
@@ -66,7 +66,7 @@ def observation_space(keys: Iterable[str], n_objects: int, image_size: int) -> s
         "actor_points": _box((_N_ACTOR_POINTS, 3)),
         "patient_points": _box((_N_ENTITY_POINTS, 3)),
         "target_points": _box((_N_ENTITY_POINTS, 3)),
-        "rgb": spaces.Box(0, 255, (*size, 3), dtype=np.uint8),
+        **{key: spaces.Box(0, 255, (*size, 3), dtype=np.uint8) for key in RGB_KEYS},
         "depth": _box(size, 0.0, np.inf, np.float32),
         "cam_extrinsics": _box((4, 4)),
         "cam_intrinsics": _box((3, 3)),

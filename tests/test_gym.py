@@ -23,6 +23,8 @@ def test_every_task_has_one_id():
 def test_observation_space_holds_what_is_asked():
     space = observation_space({"patient_points", "rgb"}, n_objects=7, image_size=64)
     assert space["rgb"].shape == (64, 64, 3) and space["rgb"].dtype == np.uint8
+    cameras = observation_space({"front_rgb", "wrist_rgb"}, n_objects=7, image_size=64)
+    assert cameras["wrist_rgb"].shape == (64, 64, 3) and "rgb" not in cameras.spaces
     assert space["object_poses"].shape == (7, 7)
     assert "object_names" not in space.spaces and "target_points" not in space.spaces
     with pytest.raises(ValueError, match="scene_points"):
