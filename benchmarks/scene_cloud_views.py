@@ -35,7 +35,7 @@ def patient_counts(data: str | Path, every: int = 10, per_task: int | None = Non
     from comani.datagen.hdf5 import open_dataset
     from comani.datagen.observations import select_demos
     from comani.datagen.verify import dataset_env
-    from comani.sim.perception import WORKSPACE_HIGH, WORKSPACE_LOW
+    from comani.sim.perception import workspace_points
     from comani.sim.rotations import quat_to_matrix
     from comani.tasks import Entity
 
@@ -54,13 +54,8 @@ def patient_counts(data: str | Path, every: int = 10, per_task: int | None = Non
                 for t in range(0, len(states), every):
                     env.set_state(states[t])
                     pose = env.entity_pose(patient)
-                    clouds = {}
-                    for view in VIEWS:
-                        frame = env.cameras.render(frozenset({"depth"}), camera=view)
-                        cam = frame.camera.back_project(frame.depth)
-                        world = frame.camera.camera_to_world(cam[np.isfinite(cam[:, 2])])
-                        inside = np.all((world >= WORKSPACE_LOW) & (world <= WORKSPACE_HIGH), 1)
-                        clouds[view] = world[inside]
+                    clouds = {view: workspace_points(env.cameras.render(
+                        frozenset({"depth"}), camera=view)) for view in VIEWS}
                     clouds["front+wrist"] = np.concatenate([clouds["front"], clouds["wrist"]])
                     for view, world in clouds.items():
                         if not len(world):

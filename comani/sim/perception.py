@@ -383,12 +383,7 @@ class Perception:
         fused from ``frames`` (the perception's views: the same cameras the entity points come
         from; the reference camera alone shows the patient in a few pixels, if at all, behind
         the arm at most grasps)."""
-        clouds = []
-        for frame in frames:
-            cam_points = frame.camera.back_project(frame.depth)
-            world = frame.camera.camera_to_world(cam_points[np.isfinite(cam_points[:, 2])])
-            clouds.append(world[np.all((world >= WORKSPACE_LOW) & (world <= WORKSPACE_HIGH),
-                                       axis=1)])
+        clouds = [workspace_points(frame) for frame in frames]
         world = np.concatenate(clouds) if clouds else np.zeros((0, 3))
         if len(world) == 0:
             return np.zeros((self.scene_points, 3))
@@ -494,6 +489,13 @@ class Perception:
 
     def _model_views(self) -> list[str]:
         return list(dict.fromkeys(CAMERA_ALIASES.get(view, view) for view in self.views))
+
+
+def workspace_points(frame: RenderedFrame) -> np.ndarray:
+    """(N, 3) world points of every pixel of ``frame``'s depth inside the workspace box."""
+    cam_points = frame.camera.back_project(frame.depth)
+    world = frame.camera.camera_to_world(cam_points[np.isfinite(cam_points[:, 2])])
+    return world[np.all((world >= WORKSPACE_LOW) & (world <= WORKSPACE_HIGH), axis=1)]
 
 
 def _visible_in(frame: RenderedFrame, mask: np.ndarray, world: np.ndarray) -> np.ndarray:
