@@ -120,11 +120,13 @@ class _LineBar(ProgressBar):
     def __init__(self, console: Any) -> None:
         self.console = console
         self.total, self.done, self.description, self.fields = 0, 0, "", {}
+        self.resumed_at = 0  # steps already done when the bar started (a resumed run)
         self.started = self.last_line = 0.0
 
     def start(self, total: int, description: str, *, completed: int = 0,
               **fields: Any) -> None:
         self.total, self.done, self.fields = total, completed, dict(fields)
+        self.resumed_at = completed
         self.description = description
         self.started = self.last_line = time.monotonic()
 
@@ -139,7 +141,10 @@ class _LineBar(ProgressBar):
     def _write(self, now: float) -> None:
         elapsed = now - self.started
         share = self.done / self.total if self.total else 1.0
-        eta = (f", ETA {_clock(elapsed * (1 - share) / share)}" if 0 < share < 1 else "")
+        # the rate of this run only: a resumed run's earlier steps took none of its time
+        done_here = self.done - self.resumed_at
+        eta = (f", ETA {_clock(elapsed * (self.total - self.done) / done_here)}"
+               if done_here > 0 and share < 1 else "")
         fields = "".join(f", {key} {value}" for key, value in self.fields.items()
                          if str(value))
         self.console.print(f"{self.description}: {self.done}/{self.total} ({100 * share:.0f}%)"

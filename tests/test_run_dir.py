@@ -362,3 +362,24 @@ def test_without_a_terminal_progress_is_written_as_plain_lines(tmp_path: Path,
         bar.advance(1, loss="0.1")
     assert out.getvalue().splitlines() == [out.getvalue().splitlines()[-1]]
     assert out.getvalue().startswith("train: 4/4 (100%), loss 0.1, 0:00:00 elapsed")
+
+
+def test_a_resumed_bars_eta_counts_only_its_own_steps(monkeypatch) -> None:
+    """A training resumed at step 8,000 of 12,000 that does 100 steps in its first minute has
+    40 minutes left, not the seconds that 8,100 steps a minute would give."""
+    import io
+
+    from rich.console import Console
+
+    import cli.progress as cli_progress
+
+    now = [1000.0]
+    monkeypatch.setattr(cli_progress.time, "monotonic", lambda: now[0])
+    out = io.StringIO()
+    bar = cli_progress.rich_progress(cli_progress.train_columns,
+                                     Console(file=out, force_terminal=False, width=200))()
+    bar.start(12_000, "train", completed=8_000, loss="-", rate="")
+    now[0] += 60.0
+    bar.advance(100, loss="0.1")
+    assert out.getvalue().strip() == ("train: 8100/12000 (68%), loss 0.1, 0:01:00 elapsed, "
+                                      "ETA 0:39:00")
