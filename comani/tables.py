@@ -340,6 +340,7 @@ def build_table(
 #: Recorded settings that change what a rate means; runs side by side that differ in one are
 #: named, so a reader does not compare rules (or perception) while believing to compare policies.
 JUDGING_SETTINGS = {"checkers_version": "checkers version", "perception": "perception",
+                    "perception_version": "perception version",
                     "scenes": "initial states (scene set)", "budget": "step budget",
                     "world": "environment", "image_size": "image size",
                     "sim_version": "simulator version"}

@@ -150,3 +150,27 @@ def test_a_run_under_another_simulator_version_is_not_resumed_and_is_named_in_ta
     a, b = load_run(tmp_path / "v1"), load_run(tmp_path / "v2").assign(run="other")
     notes = differing_settings(pd.concat([a, b]))
     assert any("simulator version" in note for note in notes), notes
+
+
+def test_a_run_under_another_perception_version_is_not_resumed_and_is_named_in_tables(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``--perception oracle`` names a setting, not what a perception version makes of it: a
+    resume after the default changes must not append the new version's episodes to the old."""
+    run_fake(tmp_path / "v2", trials=1)
+    assert "perception_version" not in json.loads((tmp_path / "v2" / RUN_FILE).read_text())
+    monkeypatch.setattr("comani.evaluation.request.PERCEPTION_VERSION", 3)
+    with pytest.raises(RunConflictError, match="perception_version: 2 there, 3 now"):
+        run_fake(tmp_path / "v2", trials=2)
+    run_fake(tmp_path / "v3", trials=1)
+    assert json.loads((tmp_path / "v3" / RUN_FILE).read_text())["perception_version"] == 3
+    a, b = load_run(tmp_path / "v2"), load_run(tmp_path / "v3").assign(run="other")
+    notes = differing_settings(pd.concat([a, b]))
+    assert any("perception version" in note for note in notes), notes
+
+
+def test_records_without_a_perception_version_read_as_v1_or_v2() -> None:
+    from comani.sim.perception_spec import recorded_perception_version
+
+    assert recorded_perception_version({}) == 1  # before --perception existed
+    assert recorded_perception_version({"perception": "oracle"}) == 2
+    assert recorded_perception_version({"perception": "oracle", "perception_version": 3}) == 3

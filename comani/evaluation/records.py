@@ -66,7 +66,12 @@ from comani.run_dir import (
 )
 from comani.run_dir import run_lock as shared_run_lock
 from comani.sim.dynamics import LEGACY_SIM_VERSION
-from comani.sim.perception_spec import DEFAULT_SPEC, LEGACY_SPEC
+from comani.sim.perception_spec import (
+    DEFAULT_SPEC,
+    LEGACY_SPEC,
+    PERCEPTION_VERSION,
+    recorded_perception_version,
+)
 from comani.sim.scene_sets import recorded_scenes
 
 REPLAYS_DIR = "replays"
@@ -149,6 +154,10 @@ class RunConfig:
     #: The ``--perception`` setting (comani.sim.perception_spec); records from before it were
     #: perceived by perception v1 (shoulder camera, per-step sampling with replacement).
     perception: str = identity_field(DEFAULT_SPEC, legacy=LEGACY_SPEC)
+    #: What that setting meant (:data:`PERCEPTION_VERSION`: cameras, sampling, tracking);
+    #: written from version 3 on (:func:`recorded_perception_version` reads older records).
+    perception_version: int = identity_field(PERCEPTION_VERSION,
+                                             recorded=recorded_perception_version)
     #: The policy's declared ``point_mode`` (comani.protocol): "track" keeps entity points.
     point_mode: str = identity_field("sample", write_default=False)
     policy_kwargs: dict[str, Any] = field(default_factory=dict, metadata=identity_metadata({}))

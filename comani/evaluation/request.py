@@ -28,7 +28,7 @@ from comani.evaluation.worker import (
 from comani.importing import target_name
 from comani.protocol import declarations
 from comani.sim.dynamics import SIM_VERSION
-from comani.sim.perception_spec import parse_perception
+from comani.sim.perception_spec import PERCEPTION_VERSION, parse_perception
 from comani.sim.scene_sets import SceneFileError, load_scene_set
 from comani.tasks import Suite, Task, parse_task_list
 
@@ -195,7 +195,7 @@ class EvaluationRequest:
             point_mode=declared.point_mode, privileged=declared.privileged, device=self.device,
             scenes=scenes,
             env_factory=injected(self.env_factory),
-            sim_version=SIM_VERSION)
+            sim_version=SIM_VERSION, perception_version=PERCEPTION_VERSION)
         return config, chosen, checkpoint
 
     def worker_config(self, config: RunConfig, checkpoint: str | None, out: Path

@@ -31,7 +31,7 @@ from comani.errors import CoManiFileNotFoundError, CoManiValueError
 from comani.metrics.failures import classify_failure
 from comani.metrics.rates import classify_switches, ordered_prefix_length
 from comani.sim.dynamics import LEGACY_SIM_VERSION
-from comani.sim.perception_spec import LEGACY_SPEC
+from comani.sim.perception_spec import LEGACY_SPEC, recorded_perception_version
 from comani.sim.scene_sets import recorded_scenes
 from comani.tasks import CodeId, PaperIndex, Suite, Task, get_task
 
@@ -114,6 +114,7 @@ def parse_record(raw: Any, where: str) -> dict[str, Any]:
         # so tables can say when the runs they put side by side differ in either
         "checkers_version": str(record.checkers_version or "1"),
         "perception": str((record.config or {}).get("perception", LEGACY_SPEC)),
+        "perception_version": str(recorded_perception_version(record.config or {})),
         # the step budget and the world played in (CoMani's protocol: the suite's budget on
         # its simulator), so a table can say when a run was not played under the protocol
         "budget": protocol_budget((record.config or {}).get("max_steps")),

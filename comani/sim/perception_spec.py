@@ -22,6 +22,7 @@ record. Parsing imports no simulator, so the CLI can reject a bad spec before an
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -55,6 +56,18 @@ VALID_FORMS = ("oracle, noisy:erode=2, noisy:erode=1,dropout=0.2,jitter=0.005, d
                "refresh:share=0.5, decimate:mm=1, "
                "cameras such as front, wrist, shoulder, front+wrist, "
                "or one of each kind joined by spaces ('front noisy:erode=2')")
+
+
+def recorded_perception_version(config: Mapping[str, Any]) -> int | str:
+    """The :data:`PERCEPTION_VERSION` a run.json or a record's ``config`` was perceived by.
+
+    Runs write it from version 3 on (a spec such as ``oracle`` names the setting, not what the
+    version's cameras and tracker make of it, so without it a v3 resume would append to a v2
+    run); before, a config with a ``perception`` field is v2 and one without it is v1."""
+    stored = config.get("perception_version")
+    if stored is not None:
+        return stored if isinstance(stored, int) else str(stored)
+    return 1 if config.get("perception", LEGACY_SPEC) == LEGACY_SPEC else 2
 
 
 class PerceptionSpecError(CoManiError, ValueError):
