@@ -91,6 +91,7 @@ def main() -> None:
     env.set_perception(Perception())
     draws = {view: draw_ms(env, view, tolerance) for view in ("front", "wrist")}
     labels = {view: relabelled_share(env, view, tolerance) for view in ("front", "wrist")}
+    rgb = {view: rgb_on_decimated_meshes(env, view, tolerance) for view in ("front", "wrist")}
     result = {
         "tolerance_mm": args.mm, "tasks": args.tasks, "scenes": args.scenes, "frames": frames,
         "faces": {"full": int(env.model.mesh_facenum.sum()),
@@ -98,6 +99,7 @@ def main() -> None:
         "decimation_s_first_env": round(decimate_s, 1),
         "perception_cpu_ms_per_frame": {n: round(1000 * c / frames, 2) for n, c in cpu.items()},
         "draw_ms": draws, "relabelled_pixel_share_last_state": labels,
+        "rgb_on_decimated_meshes_last_state": rgb,
         "visible_centroid_gap_mm": {key: summary(v, 1000) for key, v in gaps.items() if v},
         "visible_pixel_change_share": {key: summary(v, 1) for key, v in pixel_change.items()
                                        if v},
@@ -150,6 +152,30 @@ def relabelled_share(env, view: str, tolerance: float) -> float:
     full = env.cameras.render(images, camera=view).segmentation
     fast = env.cameras.render(images, camera=view, mesh_tolerance=tolerance).segmentation
     return round(float(np.mean(full != fast)), 5)
+
+
+def rgb_on_decimated_meshes(env, view: str, tolerance: float, rounds: int = 20
+                            ) -> dict[str, float]:
+    """What CoMani does not do, measured: the RGB + depth draw (what ``add-obs`` renders for
+    the image baselines) on the decimated meshes. Best-of-``rounds`` ms each way, interleaved,
+    and how much the image changes (decimation welds texture seams, so colours move too)."""
+    from comani.sim.camera import CAMERA_ALIASES, rgb_and_depth_buffer, visible_geoms_option
+
+    option, camera = visible_geoms_option(), CAMERA_ALIASES[view]
+    renderers = {"full": env.cameras.renderer(), "decimated":
+                 env.cameras.renderer(mesh_tolerance=tolerance)}
+    times: dict[str, list[float]] = {name: [] for name in renderers}
+    images = {}
+    for _ in range(rounds):
+        for name, renderer in renderers.items():
+            start = time.perf_counter()
+            renderer.update_scene(env.data, camera=camera, scene_option=option)
+            images[name] = rgb_and_depth_buffer(renderer)[0].astype(int)
+            times[name].append(time.perf_counter() - start)
+    change = np.abs(images["full"] - images["decimated"])
+    return {**{f"{name}_ms": round(1000 * min(v), 2) for name, v in times.items()},
+            "mean_abs_change": round(float(change.mean()), 3),
+            "pixel_share_changed_over_8": round(float(np.mean(change.max(axis=-1) > 8)), 4)}
 
 
 if __name__ == "__main__":
