@@ -8,6 +8,7 @@ from typing import Annotated
 
 import typer
 
+from comani.errors import CoManiValueError
 from comani.policy_registry import TRAINERS
 
 #: ``--time-limit`` units.
@@ -62,6 +63,15 @@ def train(
             "--action-space",
             help="Baselines: absolute or delta actions (default: what the "
             "paper ran each with, docs/baselines.md).",
+        ),
+    ] = None,
+    set_fields: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--set",
+            help="FIELD=VALUE: set one config field of the chosen --config (repeatable; "
+            "values read as JSON, e.g. --set prediction_type=sample --set lr=3e-4). The "
+            "checkpoint records the whole config.",
         ),
     ] = None,
     resume: Annotated[
@@ -141,6 +151,7 @@ def train(
     trainer = get_trainer(policy)
     if action_space is not None:
         _check_action_space(policy, action_space)
+    config_fields = _checked_fields(policy, config, set_fields or [])
     for path in data:  # one clear line for an unreadable file, before anything reads it
         check_readable(path)
     if init_from is not None:
@@ -165,6 +176,8 @@ def train(
         options["time_limit_s"] = limit_s
     if action_space is not None:
         options["action_space"] = action_space
+    if set_fields:
+        options["config_fields"] = config_fields
     from rich.console import Console
 
     from cli.progress import rich_progress, train_columns
@@ -178,6 +191,36 @@ def train(
     typer.echo(f"checkpoint: {checkpoint}")
     if export is not None:
         _export(checkpoint, export, half=True)
+
+
+def _checked_fields(policy: str, config: str, pairs: list[str]) -> dict[str, object]:
+    """``--set`` pairs as config fields, checked against the preset before any data loads
+    (a registered policy's; a plug-in trainer checks its own)."""
+    from comani.policy_registry import parse_policy_args
+
+    fields = parse_policy_args(pairs, option="--set")
+    presets = _presets(policy)
+    if fields and presets is not None and config in presets:
+        from policies.common.config import checked_overrides
+
+        try:
+            return checked_overrides(presets[config], fields)
+        except CoManiValueError as exc:
+            raise typer.BadParameter(str(exc), param_hint="'--set'") from None
+    return fields
+
+
+def _presets(policy: str) -> dict[str, object] | None:
+    """The named configs of a registered policy (None for a plug-in or an import path)."""
+    from policies.baselines.spec import BASELINE_PACKAGES, get_spec
+
+    if policy == "graphpoint":
+        from policies.graphpoint.configuration_graphpoint import PRESETS
+
+        return dict(PRESETS)
+    if policy in BASELINE_PACKAGES:
+        return dict(get_spec(policy).presets())
+    return None
 
 
 def _check_action_space(policy: str, action_space: str) -> None:

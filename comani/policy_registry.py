@@ -152,14 +152,14 @@ def resolve(spec: str, table: dict[str, str], what: str) -> Callable[..., Any]:
     )
 
 
-def parse_policy_args(pairs: list[str]) -> dict[str, Any]:
+def parse_policy_args(pairs: list[str], option: str = "--policy-arg") -> dict[str, Any]:
     """``--policy-arg`` pairs ``["url=ws://h:8000", "temperature=0.5"]`` -> ``make_policy``
-    kwargs (values read as JSON when they can)."""
+    kwargs (values read as JSON when they can; ``option`` names the flag in errors)."""
     kwargs: dict[str, Any] = {}
     for pair in pairs:
         key, sep, value = pair.partition("=")
         if not sep or not key.strip():
-            raise CoManiValueError(f"--policy-arg needs KEY=VALUE, got {pair!r}")
+            raise CoManiValueError(f"{option} needs KEY=VALUE, got {pair!r}")
         try:
             kwargs[key.strip()] = json.loads(value)
         except json.JSONDecodeError:

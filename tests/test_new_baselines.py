@@ -360,6 +360,45 @@ def test_cli_refuses_a_bad_action_space_in_one_line(capsys, dataset_path: Path, 
     assert not (tmp_path / "run").exists()  # refused before any training started
 
 
+@pytest.mark.parametrize("policy", ["diffusion_policy", "graphpoint"])
+def test_cli_sets_config_fields_and_the_checkpoint_records_them(capsys, dataset_path: Path,
+                                                                tmp_path: Path,
+                                                                policy: str) -> None:
+    from cli.main import main
+
+    field, value, stored = (("prediction_type", "sample", "sample") if policy != "graphpoint"
+                            else ("d_model", "16", 16))
+    code = main(["train", "--policy", policy, "--data", str(dataset_path), "--config", "tiny",
+                 "--steps", "1", "--device", "cpu", "--set", f"{field}={value}",
+                 "--set", "lr=0.002", "--out", str(tmp_path / "run")])
+    out = capsys.readouterr()
+    assert code == 0, out.err
+    checkpoint = out.out.split("checkpoint: ", 1)[1].splitlines()[0]
+    state = torch.load(checkpoint, weights_only=True)
+    config = state["config"]
+    assert config[field] == stored
+    assert state["train_config"]["lr"] == 0.002  # a training field reaches the loop too
+
+
+@pytest.mark.parametrize(("pair", "message"), [
+    ("prediction_typ=sample", "DiffusionPolicy has no config field 'prediction_typ'; its fields:"),
+    ("lr=fast", "config field 'lr' is a float (now 0.0001); got 'fast'"),
+    ("down_dims=64", "config field 'down_dims' is a tuple"),
+    ("lr", "--set needs KEY=VALUE, got 'lr'"),
+])
+def test_cli_refuses_a_bad_config_field_in_one_line(capsys, dataset_path: Path, tmp_path: Path,
+                                                     pair: str, message: str) -> None:
+    from cli.main import main
+
+    code = main(["train", "--policy", "diffusion_policy", "--data", str(dataset_path),
+                 "--config", "small", "--steps", "1", "--set", pair,
+                 "--out", str(tmp_path / "run")])
+    err = capsys.readouterr().err
+    assert code in (1, 2) and "Traceback" not in err
+    assert message in " ".join(err.split())
+    assert not (tmp_path / "run").exists()  # refused before any training started
+
+
 # -- Point Policy's points are tracks -----------------------------------------------------------
 
 

@@ -58,12 +58,17 @@ class BaselineSpec:
     def train(self, data: Any, config: Any = "small", steps: int | None = None,
               out_dir: str | Path | None = None, resume: bool = True,
               variant: str | None = None, action_space: str | None = None,
+              config_fields: Mapping[str, Any] | None = None,
               **train_overrides: Any) -> Path:
         """Train on CoMani HDF5 file(s) or packs; returns the final checkpoint path.
-        ``action_space`` (absolute or delta) overrides the config's (the paper's) choice."""
+        ``action_space`` (absolute or delta) overrides the config's (the paper's) choice, and
+        ``config_fields`` any other config field (``comani train --set``)."""
         trainer: Callable[..., Any] = load_target(self.trainer)
+        fields_ = dict(config_fields or {})
         if action_space is not None:
-            config = pick_config(self.presets(), config, action_space=action_space)
+            fields_["action_space"] = action_space
+        if fields_:
+            config = pick_config(self.presets(), config, **fields_)
         return trainer(self.name, self.model_class(), self.presets(), data, config, steps,
                        out_dir if out_dir is not None else f"runs/train/{self.name}", resume,
                        variant, **train_overrides)

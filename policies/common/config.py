@@ -84,11 +84,33 @@ def pick_config(presets: Mapping[str, ConfigT], name: str | ConfigT,
     accepted, as in :meth:`PolicyConfig.from_dict`)."""
     overrides = upgrade_field_names(overrides)
     if not isinstance(name, str):
-        return replace(name, **overrides)
+        return replace(name, **checked_overrides(name, overrides))
     try:
         preset = presets[name]
     except KeyError:
         label = type(next(iter(presets.values()))).label() if presets else "policy"
         raise CoManiValueError(f"unknown {label} config {name!r}; choose one of: "
                                f"{', '.join(presets)}") from None
-    return replace(preset, **overrides)
+    return replace(preset, **checked_overrides(preset, overrides))
+
+
+def checked_overrides(config: PolicyConfig, overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """``overrides`` for ``config``'s fields, as the fields' types (a list for a tuple, an int
+    for a float); an unknown field or a value of another kind is one line naming the choices
+    (``comani train --set`` values arrive as JSON or plain strings)."""
+    known = {f.name: getattr(config, f.name) for f in fields(config)}
+    out = {}
+    for key, value in overrides.items():
+        if key not in known:
+            raise CoManiValueError(f"{type(config).label()} has no config field {key!r}; its "
+                                   f"fields: {', '.join(sorted(known))}")
+        current = known[key]
+        if isinstance(value, list):
+            value = tuple(value)
+        if isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if current is not None and not isinstance(value, type(current)):
+            raise CoManiValueError(f"{type(config).label()} config field {key!r} is a "
+                                   f"{type(current).__name__} (now {current!r}); got {value!r}")
+        out[key] = value
+    return out

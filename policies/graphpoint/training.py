@@ -107,20 +107,22 @@ def train(data: str | Path | Sequence[str | Path], config: str | GraphPointConfi
           steps: int | None = None, out_dir: str | Path | None = None, resume: bool = True,
           variant: str | None = None, init_from: str | Path | None = None,
           device: str = "cpu", precision: str = "float32", time_limit_s: float | None = None,
-          num_workers: int = 0, exclude_ood_anywhere: bool = False, **overrides: Any) -> Path:
+          num_workers: int = 0, exclude_ood_anywhere: bool = False,
+          config_fields: Mapping[str, Any] | None = None, **overrides: Any) -> Path:
     """Train (or resume) GraphPoint; returns the final checkpoint path.
 
     ``init_from`` warm-starts from another run's checkpoint of the same config (continuing
     training, or fine-tuning on more data) with its normaliser and embeddings, so the weights
     see inputs scaled as they were trained on. ``overrides`` set config fields
-    (``batch_size=8``, ``text_encoder="fake"``, ...). ``device``, ``precision``,
+    (``batch_size=8``, ``text_encoder="fake"``, ...), as do ``config_fields`` (``comani train
+    --set``). ``device``, ``precision``,
     ``time_limit_s`` (counted from this call, data loading included) and ``num_workers`` (data
     loader processes: a GPU outruns one) go to the loop's :class:`TrainConfig`.
     ``exclude_ood_anywhere`` leaves out demos of compositions that are OOD in another suite
     (:class:`~policies.common.dataset.WindowDataset`).
     """
     deadline = time.monotonic() + time_limit_s if time_limit_s else None
-    cfg = get_config(config, variant, **overrides)
+    cfg = get_config(config, variant, **{**overrides, **(config_fields or {})})
     torch.manual_seed(TRAIN_SEED)  # reproducible initial weights and point subsets
     out_dir = Path(out_dir) if out_dir is not None else default_out_dir(cfg)
     dataset = make_dataset(data, cfg, exclude_ood_anywhere=exclude_ood_anywhere)

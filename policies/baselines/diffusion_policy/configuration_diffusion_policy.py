@@ -14,6 +14,10 @@ class DiffusionPolicyConfig(DiffusionBaselineConfig):
     image_feature_dim: int = 64
     lr: float = 1e-4
     augment_shift: int = 4
+    #: The clean chunk, not Diffusion Policy's released ε: trained from scratch at ``small``
+    #: the ε-model did not fit its own data (docs/baselines.md, "Diffusion Policy's first run";
+    #: ``comani train --set prediction_type=epsilon`` trains it).
+    prediction_type: str = "sample"
 
 
 PRESETS: dict[str, DiffusionPolicyConfig] = {
