@@ -213,6 +213,10 @@ def main(argv: list[str] | None = None) -> int:
                              "objects where another window's were (images: the same robot)")
     parser.add_argument("--policy-arg", action="append", default=[],
                         help="KEY=VALUE for the policy factory, as in comani evaluate")
+    parser.add_argument("--require-fit", action="store_true",
+                        help="exit 1 unless the chunks are closer to the demonstrations than "
+                             "holding the TCP still (scripts/baselines.sh check: a model that "
+                             "does not fit its own data is not evaluated)")
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
     args = parser.parse_args(argv)
 
@@ -247,6 +251,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"progress head: mean absolute error {result['progress_mae']:.3f} against the "
               "dataset's progress labels")
     print(f"wrote {path}")
+    if args.require_fit and not result["position_error_m"] < result["hold_error_m"]:
+        print(f"{args.policy} does not fit its training data: its chunks are no closer to the "
+              "demonstrations than holding the TCP still; do not evaluate it (train longer, or "
+              "see docs/baselines.md on checking a model)", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -3,7 +3,8 @@
 #
 #   bash scripts/baselines.sh data [KIND]        # what the image / point-cloud (rgb-points) and track (tracks) baselines read
 #   bash scripts/baselines.sh train NAME...      # `small`, its full step count, one torch thread each, two at a time
-#   bash scripts/baselines.sh check NAME...      # before evaluating: chunks against the training data (open loop, and with
+#   bash scripts/baselines.sh check NAME...      # before evaluating: chunks against the training data (open loop; fails
+#                                                # when no closer than holding the TCP still; and with
 #                                                # another demo's scene inputs: are they used?; images and scene
 #                                                # points also re-rendered with the objects moved; diffusion fit)
 #   bash scripts/baselines.sh export NAME...     # the small inference copy that ships (policies/baselines/NAME/checkpoints/)
@@ -80,7 +81,7 @@ check)  # a model that does not fit its own data (CbF's first run) or ignores wh
     no_seq check
     for name in "$@"; do
         "$PYTHON" benchmarks/open_loop.py --policy "$name" --checkpoint "$(train_dir "$name")" \
-            --data "$(data_of "$name")" --windows 32 --swap scene
+            --data "$(data_of "$name")" --windows 32 --swap scene --require-fit
         case "$name" in dp3 | act | diffusion_policy)  # another window's pixels show another robot too
             "$PYTHON" benchmarks/open_loop.py --policy "$name" --checkpoint "$(train_dir "$name")" \
                 --data "$(data_of "$name")" --windows 32 --swap objects ;;

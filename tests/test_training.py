@@ -290,6 +290,24 @@ def test_open_loop_scores_a_hold_policy_as_holding(act_file: Path) -> None:
     assert "progress_mae" not in result  # this policy has no progress head
 
 
+def test_open_loop_require_fit_fails_a_model_no_closer_than_holding_still(
+        act_file: Path, tmp_path: Path, capsys) -> None:
+    """``scripts/baselines.sh check`` stops before a model that does not fit its own data is
+    exported and evaluated (Diffusion Policy's ε run: 9.4 cm against 6.0 holding still)."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from open_loop import main
+
+    args = ["--data", str(act_file), "--windows", "4", "--history", "3", "--stride", "2",
+            "--out", str(tmp_path)]
+    hold = f"{__name__}:_HoldPolicy"
+    assert main(["--policy", hold, *args]) == 0  # a diagnostic by default
+    assert main(["--policy", hold, *args, "--require-fit"]) == 1
+    err = capsys.readouterr().err
+    assert "does not fit its training data" in err and "do not evaluate it" in err
+
+
 def test_open_loop_scores_a_progress_head_against_the_labels(act_file: Path) -> None:
     import sys
 
