@@ -373,8 +373,9 @@ def train_loop(
         lineage = None
         if init_from is not None:
             check_compatible(init_from, policy=policy, version=version, config=config,
-                             fix="fix: pass the --config and --variant the --init-from "
-                                 "checkpoint was trained with, or train without --init-from")
+                             fix="fix: pass the --config, --variant and --set fields the "
+                                 "--init-from checkpoint was trained with, or train without "
+                                 "--init-from")
             model.load_state_dict(init_from["model"])  # copy_ casts exported float16 weights
             lineage = {"path": init_from.get("exported_from") or init_from.get("path"),
                        "step": init_from.get("step"),
