@@ -150,7 +150,7 @@ def train(
     resolve_precision(precision, resolved)
     trainer = get_trainer(policy)
     if action_space is not None:
-        _check_action_space(policy, action_space)
+        _check_action_space(policy, config, action_space)
     config_fields = _checked_fields(policy, config, set_fields or [])
     for path in data:  # one clear line for an unreadable file, before anything reads it
         check_readable(path)
@@ -195,43 +195,44 @@ def train(
 
 def _checked_fields(policy: str, config: str, pairs: list[str]) -> dict[str, object]:
     """``--set`` pairs as config fields, checked against the preset before any data loads
-    (a registered policy's; a plug-in trainer checks its own)."""
+    (a registered policy's; a plug-in trainer without registered configs checks its own)."""
     from comani.policy_registry import parse_policy_args
 
     fields = parse_policy_args(pairs, option="--set")
-    presets = _presets(policy)
-    if fields and presets is not None and config in presets:
+    preset = _preset(policy, config)
+    if fields and preset is not None:
         from policies.common.config import checked_overrides
 
         try:
-            return checked_overrides(presets[config], fields)
+            return checked_overrides(preset, fields)
         except CoManiValueError as exc:
             raise typer.BadParameter(str(exc), param_hint="'--set'") from None
     return fields
 
 
-def _presets(policy: str) -> dict[str, object] | None:
-    """The named configs of a registered policy (None for a plug-in or an import path)."""
-    from policies.baselines.spec import BASELINE_PACKAGES, get_spec
+def _preset(policy: str, config: str) -> object | None:
+    """The named config ``--config`` picks (None: the policy registers no configs); an unknown
+    name is refused here, with the choices, before any data loads."""
+    from comani.policy_registry import config_presets
 
-    if policy == "graphpoint":
-        from policies.graphpoint.configuration_graphpoint import PRESETS
+    presets = config_presets(policy)
+    if presets is None:
+        return None
+    if config not in presets:
+        raise typer.BadParameter(f"{policy} has no config {config!r}; choose one of: "
+                                 f"{', '.join(presets)}", param_hint="'--config'")
+    return presets[config]
 
-        return dict(PRESETS)
-    if policy in BASELINE_PACKAGES:
-        return dict(get_spec(policy).presets())
-    return None
 
-
-def _check_action_space(policy: str, action_space: str) -> None:
-    """``--action-space`` is a baseline config field: refuse it elsewhere, and bad values,
-    before any data loads."""
+def _check_action_space(policy: str, config: str, action_space: str) -> None:
+    """``--action-space`` sets the config field ``action_space``: refuse it for a policy whose
+    config has none, and bad values, before any data loads."""
     from policies.baselines.configuration import ACTION_SPACES
-    from policies.baselines.spec import BASELINE_PACKAGES
 
-    if policy not in BASELINE_PACKAGES:
-        raise typer.BadParameter(f"{policy} has no action space to choose; --action-space is "
-                                 f"for the baselines ({', '.join(BASELINE_PACKAGES)})",
+    preset = _preset(policy, config)
+    if preset is not None and not hasattr(preset, "action_space"):
+        raise typer.BadParameter(f"{policy} has no action space to choose (its config has no "
+                                 "action_space field); --action-space is for the baselines",
                                  param_hint="'--action-space'")
     if action_space not in ACTION_SPACES:
         raise typer.BadParameter(f"{action_space!r} is not an action space; choose one of: "

@@ -18,7 +18,7 @@ Anything else of the form ``my_pkg.my_module:make_policy`` is imported as given.
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 from comani.errors import CoManiError, CoManiValueError
@@ -58,6 +58,15 @@ DEFAULT_CHECKPOINTS: dict[str, str] = {
        for name, target in POLICIES.items() if target.startswith("policies.baselines.")},
 }
 
+#: name -> ``"module:PRESETS"``: a trainable policy's named configs (``tiny``, ``small``,
+#: ``paper``, ...), in a module that imports no torch, so that ``comani train`` checks
+#: ``--config``, ``--set`` and ``--action-space`` against them before any data loads.
+CONFIGS: dict[str, str] = {
+    "graphpoint": "policies.graphpoint.configuration_graphpoint:PRESETS",
+    **{name: f"policies.baselines.{name}.configuration_{name}:PRESETS"
+       for name, target in POLICIES.items() if target.startswith("policies.baselines.")},
+}
+
 #: Registered policies that learn nothing (their records say "none", not "unknown").
 UNTRAINED_POLICIES = frozenset({"scripted"})
 
@@ -66,6 +75,7 @@ ENTRY_POINT_GROUPS: dict[str, dict[str, str]] = {
     "comani.policies": POLICIES,
     "comani.trainers": TRAINERS,
     "comani.default_checkpoints": DEFAULT_CHECKPOINTS,
+    "comani.configs": CONFIGS,
 }
 
 _entry_points_read = False
@@ -76,14 +86,16 @@ class UnknownPolicyError(CoManiError, LookupError):
 
 
 def register_policy(name: str, target: str, trainer: str | None = None,
-                    default_checkpoint: str | None = None) -> None:
-    """Add a policy under ``name`` (``target``, ``trainer`` and ``default_checkpoint`` are
-    ``"module:callable"`` strings, see the tables above)."""
+                    default_checkpoint: str | None = None, configs: str | None = None) -> None:
+    """Add a policy under ``name`` (``target``, ``trainer``, ``default_checkpoint`` and
+    ``configs`` are ``"module:attribute"`` strings, see the tables above)."""
     POLICIES[name] = target
     if trainer:
         TRAINERS[name] = trainer
     if default_checkpoint:
         DEFAULT_CHECKPOINTS[name] = default_checkpoint
+    if configs:
+        CONFIGS[name] = configs
 
 
 def read_entry_points() -> None:
@@ -165,6 +177,13 @@ def parse_policy_args(pairs: list[str], option: str = "--policy-arg") -> dict[st
         except json.JSONDecodeError:
             kwargs[key.strip()] = value
     return kwargs
+
+
+def config_presets(spec: str) -> Mapping[str, Any] | None:
+    """The named configs of policy ``spec`` (None: it registers none, e.g. an import path, whose
+    trainer checks its own)."""
+    target = _lookup(spec, CONFIGS)
+    return _load(target) if target else None
 
 
 def make_policy(spec: str, **kwargs: Any) -> Any:

@@ -198,12 +198,14 @@ def test_the_benchmark_imports_neither_the_method_nor_the_cli() -> None:
 
 PLUGIN_CHECK = """
 import sys
-from comani.policy_registry import default_checkpoint, make_policy, policy_names, trainer_names
+from comani.policy_registry import (config_presets, default_checkpoint, make_policy, policy_names,
+                                    trainer_names)
 names, trainers = policy_names(), trainer_names()
 listed_without_import = "my_plugin" not in sys.modules
 policy = make_policy("my_policy", checkpoint=None, variant="v")
 print(listed_without_import, "my_policy" in names, "my_policy" in trainers,
-      policy, default_checkpoint("my_policy", "v", suite="mod"))
+      policy, default_checkpoint("my_policy", "v", suite="mod"),
+      ",".join(config_presets("my_policy")))
 """
 
 
@@ -217,17 +219,20 @@ def test_a_plugin_registers_through_entry_points(tmp_path: Path) -> None:
         "def make_policy(checkpoint=None, variant=None):\n    return f'built-{variant}'\n"
         "def train(*args, **kwargs):\n    return None\n"
         "def default_checkpoint(variant=None, **kwargs):\n"
-        "    return f'{variant}-{kwargs[\"suite\"]}.pt'\n")
+        "    return f'{variant}-{kwargs[\"suite\"]}.pt'\n"
+        "PRESETS = {'tiny': 1, 'small': 2}\n")
     info = tmp_path / "my_plugin-0.1.dist-info"
     info.mkdir()
     (info / "METADATA").write_text("Metadata-Version: 2.1\nName: my-plugin\nVersion: 0.1\n")
     (info / "entry_points.txt").write_text(
         "[comani.policies]\nmy_policy = my_plugin:make_policy\n\n"
         "[comani.trainers]\nmy_policy = my_plugin:train\n\n"
-        "[comani.default_checkpoints]\nmy_policy = my_plugin:default_checkpoint\n")
+        "[comani.default_checkpoints]\nmy_policy = my_plugin:default_checkpoint\n\n"
+        "[comani.configs]\nmy_policy = my_plugin:PRESETS\n")
     done = subprocess.run([sys.executable, "-c", PLUGIN_CHECK], capture_output=True, text=True,
                           cwd=ROOT, env={"PYTHONPATH": f"{tmp_path}:{ROOT}"}, timeout=120)
-    assert done.stdout.split() == ["True", "True", "True", "built-v", "v-mod.pt"], done.stderr
+    assert done.stdout.split() == ["True", "True", "True", "built-v", "v-mod.pt",
+                                  "tiny,small"], done.stderr
 
 
 def test_policies_registry_is_the_benchmarks_registry() -> None:

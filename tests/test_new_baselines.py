@@ -317,13 +317,28 @@ def test_every_baseline_is_declared_once_and_registered(name: str) -> None:
 
 def test_declarations_and_configs_load_without_torch() -> None:
     code = ("import sys\n"
+            "from comani.policy_registry import TRAINERS, config_presets\n"
             "from policies.baselines.spec import BASELINE_PACKAGES, get_spec\n"
             "for name in BASELINE_PACKAGES:\n"
             "    spec = get_spec(name); spec.presets()['small']; spec.config_class()\n"
+            "for name in TRAINERS:\n"
+            "    config_presets(name)['small']\n"
             "print('torch' in sys.modules)\n")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                             check=True)
     assert result.stdout.strip() == "False"
+
+
+def test_every_trainer_registers_the_configs_it_trains() -> None:
+    """``comani train`` checks --config/--set against the registry's presets: they must be the
+    very dicts the trainers pick from."""
+    from comani.policy_registry import config_presets
+    from policies.graphpoint.configuration_graphpoint import PRESETS as GRAPHPOINT_PRESETS
+
+    assert config_presets("graphpoint") is GRAPHPOINT_PRESETS
+    for name in ALL:
+        assert config_presets(name) is get_spec(name).presets()
+    assert config_presets("policies.remote:make_policy") is None  # an import path: its own
 
 
 # -- the command line ------------------------------------------------------------------------
@@ -358,6 +373,19 @@ def test_cli_refuses_a_bad_action_space_in_one_line(capsys, dataset_path: Path, 
     assert code == 2 and "Traceback" not in err
     assert message in " ".join(err.split())
     assert not (tmp_path / "run").exists()  # refused before any training started
+
+
+@pytest.mark.parametrize("policy", ["dp3", "graphpoint"])
+def test_cli_refuses_an_unknown_config_in_one_line(capsys, dataset_path: Path, tmp_path: Path,
+                                                   policy: str) -> None:
+    from cli.main import main
+
+    code = main(["train", "--policy", policy, "--data", str(dataset_path), "--config", "smal",
+                 "--steps", "1", "--out", str(tmp_path / "run")])
+    err = " ".join(capsys.readouterr().err.split())
+    assert code == 2 and "Traceback" not in err
+    assert f"{policy} has no config 'smal'; choose one of: " in err and "small" in err
+    assert not (tmp_path / "run").exists()
 
 
 @pytest.mark.parametrize("policy", ["diffusion_policy", "graphpoint"])

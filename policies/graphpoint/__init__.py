@@ -10,7 +10,7 @@ Training lives in :mod:`policies.graphpoint.training`.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from comani.errors import CoManiFileNotFoundError, CoManiValueError
 from policies.graphpoint.configuration_graphpoint import (
@@ -20,8 +20,24 @@ from policies.graphpoint.configuration_graphpoint import (
     GraphPointConfig,
     get_config,
 )
-from policies.graphpoint.modeling_graphpoint import GraphPointModel
-from policies.graphpoint.policy_graphpoint import GraphPointPolicy
+
+if TYPE_CHECKING:
+    from policies.graphpoint.modeling_graphpoint import GraphPointModel
+    from policies.graphpoint.policy_graphpoint import GraphPointPolicy
+
+#: What this package exports from modules that import torch: loaded on first use, so that its
+#: configs and shipped paths (``comani train`` checks, ``comani tasks``) stay light.
+_LAZY = {"GraphPointModel": "policies.graphpoint.modeling_graphpoint",
+         "GraphPointPolicy": "policies.graphpoint.policy_graphpoint"}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 _CHECKPOINTS = Path(__file__).parent / "checkpoints"
 
@@ -52,6 +68,7 @@ def load_model(checkpoint: str | Path) -> GraphPointModel:
     from policies.common.language import EmbeddingCache
     from policies.common.normalization import Normalizer
     from policies.common.training import check_compatible, code_version, load_checkpoint
+    from policies.graphpoint.modeling_graphpoint import GraphPointModel
     from policies.graphpoint.training import POLICY_NAME
 
     state = load_checkpoint(checkpoint, policy=POLICY_NAME)
@@ -93,6 +110,8 @@ def make_policy(checkpoint: str | Path | None = None, variant: str | None = None
     import torch
 
     from policies.common.runtime import resolve_device, set_inference_threads
+    from policies.graphpoint.modeling_graphpoint import GraphPointModel
+    from policies.graphpoint.policy_graphpoint import GraphPointPolicy
 
     precisions = {"float32": torch.float32, "bfloat16": torch.bfloat16}
     if encoder_precision not in precisions:
