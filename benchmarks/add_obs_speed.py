@@ -11,7 +11,12 @@ GL context) that the full set pays once per process, so it is measured on its ow
 of the steady per-frame CPU time, from which ``full_set_free_cores_min`` is the wall clock on
 ``min(workers, 2)`` otherwise idle cores.
 
+``--every 1,2`` also times ``--every 2`` (half the frames rendered; its copy is checked against
+the every-step copy's rows 0, 2, 4, ...): the rates are per dataset step, so the full-set
+estimates are what the whole set would take that way.
+
     python benchmarks/add_obs_speed.py --data datasets/mod.hdf5 --demos 4 --workers 1,2
+    python benchmarks/add_obs_speed.py --demos 3 --workers 1 --skip-old --every 1,2
 """
 
 from __future__ import annotations
@@ -86,25 +91,27 @@ def _cpu_seconds() -> float:
     return times.user + times.system + times.children_user + times.children_system
 
 
-def timed_run(src: Path, out: Path, keys: list[str], workers: int, fewest_draws: bool
-              ) -> dict[str, Any]:
+def timed_run(src: Path, out: Path, keys: list[str], workers: int, fewest_draws: bool,
+              every: int = 1) -> dict[str, Any]:
     from comani.datagen.observations import add_observations
 
     wall, cpu = time.perf_counter(), _cpu_seconds()
-    report = add_observations(src, out, keys, workers=workers, fewest_draws=fewest_draws)
+    report = add_observations(src, out, keys, workers=workers, fewest_draws=fewest_draws,
+                              every=every)
     wall, cpu = time.perf_counter() - wall, _cpu_seconds() - cpu
-    return {"path": "new" if fewest_draws else "old", "workers": workers,
+    return {"path": "new" if fewest_draws else "old", "workers": workers, "every": every,
             "demos": report.demos, "frames": report.steps, "wall_s": round(wall, 2),
             "cpu_s": round(cpu, 2), "frames_per_s": round(report.steps / wall, 3),
             "cpu_ms_per_frame": round(1000 * cpu / report.steps, 2)}
 
 
-def same_observations(a: Path, b: Path, keys: list[str]) -> bool:
+def same_observations(a: Path, b: Path, keys: list[str], every: int = 1) -> bool:
+    """``b``'s arrays equal ``a``'s (an every-step copy) at the steps ``b`` stores."""
     from comani.datagen.hdf5 import open_dataset
 
     with open_dataset(a) as first, open_dataset(b) as second:
         return first.names == second.names and all(
-            np.array_equal(first.demo(n).obs[k], second.demo(n).obs[k])
+            np.array_equal(first.demo(n).obs[k][::every], second.demo(n).obs[k])
             for n in first.names for k in keys)
 
 
@@ -115,6 +122,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--obs", default="rgb,scene_points")
     parser.add_argument("--workers", default="1,2", help="New-path process counts to time.")
     parser.add_argument("--skip-old", action="store_true", help="Time the new path only.")
+    parser.add_argument("--every", default="1", help="add-obs --every spacings to time (new "
+                        "path; the first run of the plan is the every-step reference).")
     parser.add_argument("--full-frames", type=int, default=MOD_FRAMES)
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
     args = parser.parse_args(argv)
@@ -124,16 +133,21 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         src = first_demos(args.data, Path(tmp) / "src.hdf5", args.demos)
         startup = startup_cpu_seconds(src)
         print(f"start-up CPU seconds: {startup}", flush=True)
-        plan = [] if args.skip_old else [(1, False)]
-        plan += [(int(w), True) for w in args.workers.split(",")]
+        spacings = sorted({int(e) for e in args.every.split(",")})
+        plan = [] if args.skip_old else [(1, False, 1)]
+        plan += [(int(w), True, e) for e in spacings for w in args.workers.split(",")]
+        if plan[0][2] != 1:
+            parser.error("--every must include 1 (the reference the other copies are checked "
+                         "against)")
         copies = []
-        for workers, fewest in plan:
-            out = Path(tmp) / f"{'new' if fewest else 'old'}-{workers}.hdf5"
-            run = timed_run(src, out, keys, workers, fewest)
+        for workers, fewest, every in plan:
+            out = Path(tmp) / f"{'new' if fewest else 'old'}-{workers}-every{every}.hdf5"
+            run = timed_run(src, out, keys, workers, fewest, every)
             runs.append(run)
-            copies.append(out)
+            copies.append((out, every))
             print(json.dumps(run), flush=True)
-        identical = all(same_observations(copies[0], other, keys) for other in copies[1:])
+        identical = all(same_observations(copies[0][0], other, keys, every)
+                        for other, every in copies[1:])
     old = next((r for r in runs if r["path"] == "old"), None)
     for run in runs:
         run["full_set_wall_min"] = round(args.full_frames / run["frames_per_s"] / 60, 1)

@@ -362,6 +362,12 @@ def add_obs(
         typer.Option("--workers", "-w", min=1, help="Render demos in this many processes "
                      "(one per core; the copy is the same)."),
     ] = 1,
+    every: Annotated[
+        int,
+        typer.Option("--every", min=1, help="Render --obs at steps 0, N, 2N, ... only (N times "
+                     "faster; trainers cut windows there, so N must divide their obs_stride, "
+                     "10: use 2 or 5)."),
+    ] = 1,
 ) -> None:
     """Render extra observations (images, scene points) from the stored states into a copy;
     ``--point-mode track`` re-perceives the entity points as tracks."""
@@ -380,7 +386,7 @@ def add_obs(
             bar = progress.add_task("rendering", total=total)
             report = add_observations(path, out, keys, per_task=per_task, image_size=image_size,
                                       on_demo=lambda _: progress.advance(bar),
-                                      point_mode=point_mode, workers=workers)
+                                      point_mode=point_mode, workers=workers, every=every)
     except (DatasetError, ValueError) as exc:
         _fail(str(exc))
     console.print(f"[green]{report.demos} demos ({report.steps} steps) with "

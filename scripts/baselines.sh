@@ -11,7 +11,10 @@
 #   bash scripts/baselines.sh evaluate NAME...   # SUITE's ID + OOD tasks, TRIALS per task, ES, WORKERS, from the shipped copy
 #   bash scripts/baselines.sh table NAME...      # the rows beside the paper's
 #
-# TIME_LIMIT=1.5h stops each training before that much wall clock with a checkpoint (rerun to
+# EVERY=2 renders the images and clouds at every second step only (add-obs --every: half the
+# drawing, windows cut at those steps; the committed models' data render every step) and OBS
+# picks what `data rgb-points` renders (default front_rgb,wrist_rgb,scene_points; DP3 reads
+# scene_points only). TIME_LIMIT=1.5h stops each training before that much wall clock with a checkpoint (rerun to
 # continue; the logs append). SUITE=mod (default) or act picks the training data (that suite's ID demonstrations) and the
 # evaluated suite; SUITE=seq evaluates the Mod models on CoMani-Seq (the paper runs Seq with the
 # Mod model; `train` and `data` refuse it). Every baseline trains with --exclude-ood-anywhere
@@ -53,12 +56,13 @@ data)
     mkdir -p runs/train
     kinds=${1:-"rgb-points tracks"}
     case " $kinds " in *" rgb-points "*)
-        [ -f "$(data_of dp3)" ] || /usr/bin/time -v $COMANI dataset add-obs "$DATA" --obs front_rgb,wrist_rgb,scene_points \
-            --workers 2 --out "$(data_of dp3)" 2>&1 | tee "runs/train/add-obs-$SUITE-rgb-points.log" ;;
+        [ -f "$(data_of dp3)" ] || /usr/bin/time -v $COMANI dataset add-obs "$DATA" \
+            --obs "${OBS:-front_rgb,wrist_rgb,scene_points}" --every "${EVERY:-1}" --workers "$WORKERS" \
+            --out "$(data_of dp3)" 2>&1 | tee "runs/train/add-obs-$SUITE-rgb-points.log" ;;
     esac
     case " $kinds " in *" tracks "*)
         [ -f "$(data_of point_policy)" ] || /usr/bin/time -v $COMANI dataset add-obs "$DATA" \
-            --point-mode track --workers 2 --out "$(data_of point_policy)" 2>&1 | tee "runs/train/add-obs-$SUITE-tracks.log" ;;
+            --point-mode track --workers "$WORKERS" --out "$(data_of point_policy)" 2>&1 | tee "runs/train/add-obs-$SUITE-tracks.log" ;;
     esac
     ;;
 train)

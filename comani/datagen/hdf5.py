@@ -10,6 +10,11 @@ so the layout is defined once::
         actions (T,7) float32, states (T,S) float64, rewards (T,), dones (T,), obs/<key> (T,...)
     /mask/train, /mask/valid   demo names as bytes
 
+An optional (large) observation may be stored at every N-th step only (``comani dataset add-obs
+--every N``): ``obs/<key>`` then holds the steps 0, N, 2N, ... (``ceil(T / N)`` rows) and its
+``frame_every`` attribute says N (:func:`frame_every`); readers that need a frame of every step
+(the LeRobot export) leave such a key out, and the trainers cut windows at those steps only.
+
 A demo's ``comani`` attribute is defined by :class:`DemoMeta` (``to_attrs``/``from_attrs``),
 which the generator, the trainers' loader and the test fixtures share; :class:`Demo` carries it
 as the stored dict.
@@ -55,6 +60,8 @@ REQUIRED_OBS: dict[str, tuple[int, ...]] = {
 OBJECT_NAMES = tuple(e.value for e in SCENE_OBJECTS)
 #: Observation keys written only when asked for (they are large).
 OPTIONAL_OBS = ("rgb", "front_rgb", "wrist_rgb", "depth", "scene_points")
+#: Attribute of an ``obs/<key>`` array stored at every N-th step only (N > 1; absent: every step).
+FRAME_EVERY_ATTR = "frame_every"
 #: Keys of each demo's ``comani`` attribute.
 DEMO_META_KEYS = ("suite", "paper_index", "code_id", "instruction", "subtask", "init_index",
                   "source_demo", "subtask_boundaries", "seed")
@@ -77,10 +84,16 @@ class Demo:
     rewards: np.ndarray | None = None
     dones: np.ndarray | None = None
     name: str = ""
+    #: Optional observations stored at every N-th step only: key -> N (see the module doc).
+    obs_every: dict[str, int] = field(default_factory=dict)
 
     @property
     def num_samples(self) -> int:
         return len(self.actions)
+
+    def stored_steps(self, key: str) -> int:
+        """How many rows ``obs/<key>`` has: one per step, or per N-th step (0, N, 2N, ...)."""
+        return stored_rows(self.num_samples, self.obs_every.get(key, 1))
 
     def __post_init__(self) -> None:
         n = len(self.actions)
@@ -208,6 +221,16 @@ def progress_labels(length: int) -> np.ndarray:
     return np.linspace(0.0, 1.0, length, dtype=np.float32)
 
 
+def stored_rows(steps: int, every: int) -> int:
+    """Rows of an observation stored at steps 0, ``every``, 2 ``every``, ... of ``steps``."""
+    return -(-int(steps) // int(every))
+
+
+def frame_every(array: h5py.Dataset) -> int:
+    """N for an ``obs/<key>`` array stored at every N-th step (1: every step)."""
+    return int(array.attrs.get(FRAME_EVERY_ATTR, 1))
+
+
 def check_demo(demo: Demo, where: str = "demo") -> None:
     """Raise :class:`DatasetError` if ``demo`` does not fit the layout."""
     n = demo.num_samples
@@ -223,9 +246,16 @@ def check_demo(demo: Demo, where: str = "demo") -> None:
             problems.append(f"obs/{key} is missing")
         elif demo.obs[key].shape != (n, *shape):
             problems.append(f"obs/{key} has shape {demo.obs[key].shape}, expected {(n, *shape)}")
+    for key, every in demo.obs_every.items():
+        if key not in OPTIONAL_OBS or int(every) < 1:
+            problems.append(f"obs/{key} is stored every {every} steps; only the optional "
+                            f"observations ({', '.join(OPTIONAL_OBS)}) may skip steps (N >= 1)")
     for key, value in demo.obs.items():
-        if key not in REQUIRED_OBS and len(value) != n:
-            problems.append(f"obs/{key} has {len(value)} steps, expected {n}")
+        if key not in REQUIRED_OBS and len(value) != demo.stored_steps(key):
+            every = demo.obs_every.get(key, 1)
+            expected = (f"{n}" if every == 1 else
+                        f"{demo.stored_steps(key)} (steps 0, {every}, ... of {n})")
+            problems.append(f"obs/{key} has {len(value)} steps, expected {expected}")
     try:
         DemoMeta.from_attrs(demo.meta)
     except DatasetError as exc:
@@ -268,7 +298,9 @@ class DatasetWriter:
         obs = group.create_group("obs")
         for key, value in demo.obs.items():
             stored = _stored(key, value)
-            obs.create_dataset(key, data=stored, **_layout(key, stored))
+            array = obs.create_dataset(key, data=stored, **_layout(key, stored))
+            if demo.obs_every.get(key, 1) > 1:
+                array.attrs[FRAME_EVERY_ATTR] = int(demo.obs_every[key])
         self._total += demo.num_samples
         self._names.append(name)
         if valid:
@@ -381,10 +413,12 @@ class Dataset:
             obs_group = group["obs"]
             keys = list(obs_group) if obs_keys is None else list(obs_keys)
             obs = {k: obs_group[k][()] for k in keys}
+            every = {k: frame_every(obs_group[k]) for k in keys}
             return Demo(actions=group["actions"][()], states=group["states"][()], obs=obs,
                         meta=json.loads(group.attrs.get("comani", "{}")),
                         model_file=str(group.attrs.get("model_file", "")),
-                        rewards=group["rewards"][()], dones=group["dones"][()], name=name)
+                        rewards=group["rewards"][()], dones=group["dones"][()], name=name,
+                        obs_every={k: n for k, n in every.items() if n > 1})
         except (KeyError, OSError) as exc:
             raise DatasetError(f"{self.path}:{name} cannot be read ({exc}); the file is damaged "
                                "or was written by another tool; `comani dataset verify` checks "

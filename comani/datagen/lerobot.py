@@ -21,7 +21,7 @@ quaternion (wxyz) and gripper opening; the other features keep CoMani's names un
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -46,11 +46,12 @@ def _vector(dim: int, dtype: str = "float32") -> dict[str, Any]:
     return {"dtype": dtype, "shape": [dim], "names": None}
 
 
-def _exported_keys(obs: dict[str, np.ndarray]) -> list[str]:
-    """Fixed-size numeric observations other than the state (images are left out)."""
+def _exported_keys(obs: dict[str, np.ndarray], every: Mapping[str, int]) -> list[str]:
+    """Fixed-size numeric observations other than the state (images are left out, and so is
+    an observation stored at every N-th step only: a LeRobot frame has every feature)."""
     return sorted(k for k, v in obs.items()
                   if k not in (*STATE_KEYS, *RGB_KEYS, "progress", "depth") and v.ndim >= 2
-                  and np.issubdtype(v.dtype, np.number))
+                  and np.issubdtype(v.dtype, np.number) and every.get(k, 1) == 1)
 
 
 class _DataWriter:
@@ -162,7 +163,7 @@ def export_lerobot(src: str | Path, out: str | Path,
                 demo = dataset.demo(name)
                 instruction = str(demo.meta.get("instruction", ""))
                 task_index = tasks.setdefault(instruction, len(tasks))
-                keys = _exported_keys(demo.obs)
+                keys = _exported_keys(demo.obs, demo.obs_every)
                 columns = _frame_table(demo, keys, episode, total, task_index)
                 table = _arrow(columns)
                 if writer is None:

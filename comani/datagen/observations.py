@@ -27,8 +27,11 @@ of an episode whose perception is seeded with the demo's seed (the seeding of
 (about 30 ms of CPU for RGB and 20 ms for depth at 128 px, software GL), so add-obs draws as
 little as gives the same arrays (``Cameras.render(fewest_draws=True)``: depth read from the RGB
 draw, no segmentation) and spreads demos over ``workers`` processes; ``tests/test_add_obs.py``
-checks both against ``env.observe``. Every frame is rendered: the trainers read windows at
-every step.
+checks both against ``env.observe``. ``every=N`` (``--every N``) renders the steps 0, N, 2N, ...
+only and stores those rows (``frame_every``, :mod:`comani.datagen.hdf5`): N times less drawing,
+and each stored frame is exactly the every-step copy's (the per-step draws are keyed by the
+step). The trainers then cut windows at those steps, which needs N to divide their ``obs_stride``
+(10: N = 2 or 5 keep every window's frames; the evaluator's calls are steps 0, 10, 20, ...).
 """
 
 from __future__ import annotations
@@ -177,9 +180,9 @@ class FewestDraws:
 
 
 def render_observations(env: Any, states: Sequence[np.ndarray], keys: Sequence[str], *,
-                        perception_seed: Sequence[int] | int = 0, fewest_draws: bool = True
-                        ) -> dict[str, np.ndarray]:
-    """``keys`` at every state (restored with ``set_state``, nothing simulated), as
+                        perception_seed: Sequence[int] | int = 0, fewest_draws: bool = True,
+                        every: int = 1) -> dict[str, np.ndarray]:
+    """``keys`` at every ``every``-th state (restored with ``set_state``, nothing simulated), as
     ``env.observe`` gives them at step ``t`` of an episode seeded with ``perception_seed``.
 
     ``fewest_draws=False`` calls ``env.observe`` itself (the evaluator's path, and add-obs's
@@ -192,8 +195,8 @@ def render_observations(env: Any, states: Sequence[np.ndarray], keys: Sequence[s
     cameras: FrameSource = FewestDraws(env.cameras) if fewest_draws else env.cameras
     wanted = frozenset(keys)
     frames: dict[str, list[np.ndarray]] = {k: [] for k in keys}
-    for t, state in enumerate(states):
-        env.set_state(np.asarray(state, dtype=float))
+    for t in range(0, len(states), max(1, int(every))):
+        env.set_state(np.asarray(states[t], dtype=float))
         env.step_count = t  # the step the evaluator would be at (its per-step draws)
         if fewest_draws:  # env.observe's camera keys, without the proprioception
             obs = perception.observe(cameras, env.world_state(), env.geometry, env.subtask,
@@ -217,6 +220,8 @@ class RenderJob:
     #: The ``--perception`` setting the source's points were perceived with (its env_args):
     #: re-perceived points (``point_mode``) are perceived alike.
     perception: str | None = None
+    #: Render every N-th step only (``keys``; re-perceived entity points cover every step).
+    every: int = 1
 
     def make_env(self, dataset: Dataset) -> Any:
         env = dataset_env(dataset, image_size=self.image_size)
@@ -230,7 +235,8 @@ class RenderJob:
         env.set_subtask(demo_task(demo).subtasks[0])
         seed = int(demo.meta.get("seed", 0))
         obs = render_observations(env, demo.states, self.keys, perception_seed=seed,
-                                  fewest_draws=self.fewest_draws) if self.keys else {}
+                                  fewest_draws=self.fewest_draws,
+                                  every=self.every) if self.keys else {}
         if self.point_mode is not None:  # as the evaluator perceives them (its cadence, draws)
             obs.update(perceive_states(env, demo.states, tuple(sorted(ENTITY_POINT_KEYS)),
                                        perception_seed=seed))
@@ -282,12 +288,13 @@ def add_observations(src: str | Path, out: str | Path, keys: Sequence[str],
                      per_task: int | None = None, image_size: int | None = None,
                      on_demo: Callable[[str], None] | None = None,
                      point_mode: str | None = None, workers: int = 1,
-                     fewest_draws: bool = True) -> AddObsReport:
+                     fewest_draws: bool = True, every: int = 1) -> AddObsReport:
     """Copy ``src`` to ``out`` with ``keys`` rendered for every kept demo; ``point_mode``
     re-perceives ``patient_points`` / ``target_points`` in that mode (see the module doc).
 
     ``workers`` > 1 renders demos in that many processes (the copy is the same, demo for demo);
-    ``fewest_draws=False`` renders through ``env.observe`` itself (the reference path).
+    ``fewest_draws=False`` renders through ``env.observe`` itself (the reference path);
+    ``every`` N > 1 renders and stores ``keys`` at steps 0, N, 2N, ... only.
     """
     keys = tuple(dict.fromkeys(keys))
     unknown = sorted(set(keys) - set(OPTIONAL_OBS))
@@ -300,6 +307,9 @@ def add_observations(src: str | Path, out: str | Path, keys: Sequence[str],
         )
     if workers < 1:
         raise CoManiValueError(f"--workers {workers}: use 1 or more processes")
+    if every < 1 or (every > 1 and not keys):
+        raise CoManiValueError(f"--every {every}: give N >= 1, with --obs (it thins the rendered "
+                               "observations; re-perceived points cover every step)")
     src, out = Path(src), Path(out)
     if src.resolve() == out.resolve():
         raise CoManiValueError(f"--out {out} is the input file; write the copy elsewhere")
@@ -308,7 +318,7 @@ def add_observations(src: str | Path, out: str | Path, keys: Sequence[str],
         if image_size is not None:
             env_kwargs["image_size"] = int(image_size)
         job = RenderJob(str(src), keys, int(env_kwargs.get("image_size", 128)), point_mode,
-                        fewest_draws, recorded_perception(src).get("spec"))
+                        fewest_draws, recorded_perception(src).get("spec"), every)
         env_args = {**dataset.env_args, "env_kwargs": env_kwargs}
         entity_keys: tuple[str, ...] = ()
         if point_mode is not None:
@@ -316,7 +326,8 @@ def add_observations(src: str | Path, out: str | Path, keys: Sequence[str],
             env_args["perception"] = {**dict(env_args.get("perception") or {}),
                                       "point_mode": point_mode}
         meta = {k: v for k, v in dataset.meta.items() if k not in _WRITER_META}
-        meta["obs_added"] = {"keys": [*keys, *entity_keys], "from": str(src)}
+        meta["obs_added"] = {"keys": [*keys, *entity_keys], "from": str(src),
+                             **({"every": every} if every > 1 else {})}
         valid = set(dataset.mask("valid"))
         names = select_demos(dataset, per_task)
         steps = 0
@@ -327,6 +338,10 @@ def add_observations(src: str | Path, out: str | Path, keys: Sequence[str],
             for name, obs in zip(names, _rendered(job, dataset, names, workers), strict=True):
                 demo = dataset.demo(name)
                 demo.obs.update(obs)
+                demo.obs_every.update({key: every for key in keys if every > 1})
+                for key in keys:  # re-rendered at every step: any earlier thinning is gone
+                    if every == 1:
+                        demo.obs_every.pop(key, None)
                 writer.add(demo, valid=name in valid)
                 steps += demo.num_samples
                 if on_demo is not None:

@@ -11,6 +11,9 @@ inside a demo (``actions``) or observation keys (``actor_points`` for ``obs/acto
 
 Small arrays are loaded into memory; large ones (``rgb``, ``depth``, ``scene_points``) can be
 read per sample with ``lazy_keys``, so image baselines do not need the whole file in RAM.
+A large observation stored at every N-th step only (``comani dataset add-obs --every N``) gives
+windows at steps 0, N, 2N, ... of each demo: their frames ``t - k * obs_stride`` are all stored
+when N divides ``obs_stride`` (checked, with the fix named).
 
 A *training pack* (:mod:`policies.common.pack`, ``comani dataset pack``) is read the same way and
 yields the same samples: it is an HDF5 file of this layout holding only the arrays a policy
@@ -34,7 +37,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from comani.datagen.hdf5 import DemoMeta, recorded_perception
+from comani.datagen.hdf5 import DemoMeta, frame_every, recorded_perception, stored_rows
 from comani.errors import CoManiError, CoManiFileNotFoundError
 from comani.paths import portable_path
 from comani.protocol import ACTION_DIM
@@ -267,6 +270,7 @@ class WindowDataset(Dataset):
         self.excluded: list[DemoInfo] = []
         self.demos: list[DemoInfo] = []
         self._arrays: list[dict[str, np.ndarray]] = []
+        self._every: list[dict[str, int]] = []  # per demo: keys stored at every N-th step
         self._handles: dict[int, h5py.File] = {}
         self.packs: dict[int, dict[str, Any]] = {}  # file index -> pack header
         self.language_tables: dict[str, dict[str, np.ndarray]] = {}  # encoder -> text -> vector
@@ -292,6 +296,7 @@ class WindowDataset(Dataset):
                         self.excluded.append(info)
                         continue
                     where = f"{path}:{name}"
+                    every = self._stored_every(group, where)
                     arrays = {}
                     for key in sorted(all_keys - self.lazy_keys):
                         if array_path(key) not in group:
@@ -301,42 +306,84 @@ class WindowDataset(Dataset):
                                 f"{where} has no '{array_path(key)}'; this policy needs it "
                                 f"({fix})")
                         arrays[key] = read_array(group, key)
-                        check_array(key, arrays[key], info.length, where)
+                        check_array(key, arrays[key], stored_rows(info.length,
+                                                                  every.get(key, 1)), where)
                     if "obs/progress" in group:
                         arrays["progress"] = read_array(group, "progress").astype(np.float32)
                         check_array("progress", arrays["progress"], info.length, where)
                     self.demos.append(info)
                     self._arrays.append(arrays)
+                    self._every.append(every)
         if not self.demos:
             raise DatasetFormatError(
                 f"no training demos selected from {', '.join(map(str, self.paths))} "
                 f"(split={split!r}, tasks filter={wanted}, include_ood={include_ood}, "
                 f"exclude_ood_anywhere={exclude_ood_anywhere})")
+        #: Per demo, the step spacing of its windows (1, or the N its thinned keys are stored at).
+        self.window_every = [max(every.values(), default=1) for every in self._every]
         self._index = np.array([(d, t) for d, info in enumerate(self.demos)
-                                for t in range(info.length)], dtype=np.int64)
+                                for t in range(0, info.length, self.window_every[d])],
+                               dtype=np.int64).reshape(-1, 2)
+        self._offsets = np.searchsorted(self._index[:, 0], np.arange(len(self.demos)))
 
     def __len__(self) -> int:
         return len(self._index)
 
+    def _stored_every(self, group: h5py.Group, where: str) -> dict[str, int]:
+        """The keys this dataset reads that ``group`` stores at every N-th step only (key ->
+        N), refused where windows could not be cut: a thinned key read as a future or start
+        frame, two spacings, or one that does not divide ``obs_stride``."""
+        every = {key: frame_every(group[array_path(key)]) for key in self.obs_keys
+                 if array_path(key) in group}
+        every = {key: n for key, n in every.items() if n > 1}
+        for key in (*self.future_keys, *self.start_keys):
+            if array_path(key) in group and frame_every(group[array_path(key)]) > 1:
+                raise DatasetFormatError(f"{where}: '{array_path(key)}' is stored every "
+                                         f"{frame_every(group[array_path(key)])} steps, but this "
+                                         "policy reads it as a future or subtask-start frame; "
+                                         "render it at every step (comani dataset add-obs "
+                                         "without --every)")
+        if len(set(every.values())) > 1:
+            raise DatasetFormatError(f"{where}: observations stored at different spacings "
+                                     f"({every}); render them with one --every")
+        for key, n in every.items():
+            if self.n_obs > 1 and self.obs_stride % n:
+                raise DatasetFormatError(
+                    f"{where}: '{array_path(key)}' is stored every {n} steps, which does not "
+                    f"divide this policy's obs_stride {self.obs_stride}; re-render with "
+                    f"`comani dataset add-obs --every` a divisor of {self.obs_stride}")
+        return every
+
     # -- reading ---------------------------------------------------------------------------
 
     def _frames(self, demo: int, key: str, frames: np.ndarray) -> np.ndarray:
+        every = self._every[demo].get(key, 1)
+        rows = frames // every  # windows start at multiples of every, and so do their frames
         if key not in self.lazy_keys:
-            return self._arrays[demo][key][frames]
+            return self._arrays[demo][key][rows]
         info = self.demos[demo]
         if info.file_index not in self._handles:  # opened per worker process, after fork
             self._handles[info.file_index] = h5py.File(self.paths[info.file_index], "r")
         data = self._handles[info.file_index][f"data/{info.group}/{array_path(key)}"]
-        low, high = int(frames.min()), int(frames.max())
-        return np.asarray(data[low:high + 1])[frames - low]
+        low, high = int(rows.min()), int(rows.max())
+        return np.asarray(data[low:high + 1])[rows - low]
+
+    def stored_steps(self, demo: int, key: str) -> np.ndarray:
+        """The steps of demo number ``demo`` at which ``key`` is stored (all, or every N-th)."""
+        return np.arange(0, self.demos[demo].length, self._every[demo].get(key, 1))
 
     def demo_array(self, demo: int, key: str) -> np.ndarray:
-        """Every frame of ``key`` (a key this dataset reads) in demo number ``demo``."""
-        return self._frames(demo, key, np.arange(self.demos[demo].length))
+        """Every stored frame of ``key`` (a key this dataset reads) in demo number ``demo``
+        (at :meth:`stored_steps`)."""
+        return self._frames(demo, key, self.stored_steps(demo, key))
 
     def item_of(self, demo: int, t: int) -> int:
         """The sample index of step ``t`` of demo number ``demo`` (inverse of ``["index"]``)."""
-        return int(sum(info.length for info in self.demos[:demo])) + int(t)
+        every = self.window_every[demo]
+        if t % every or not 0 <= t < self.demos[demo].length:
+            raise IndexError(f"demo {demo} has no window at step {t} (its windows are every "
+                             f"{every} steps of {self.demos[demo].length})")
+        return int(self._offsets[demo]) + int(t) // every
 
     def window_frames(self, demo: int, t: int) -> tuple[np.ndarray, np.ndarray]:
         """Observation and future frame indices of sample (demo, t), clamped to the demo."""
@@ -371,9 +418,8 @@ class WindowDataset(Dataset):
     # -- summaries -------------------------------------------------------------------------
 
     def all_frames(self, key: str) -> np.ndarray:
-        """Every frame of ``key`` over the selected demos (for normalisation statistics)."""
-        return np.concatenate([self._frames(d, key, np.arange(info.length))
-                               for d, info in enumerate(self.demos)])
+        """Every stored frame of ``key`` over the selected demos (normalisation statistics)."""
+        return np.concatenate([self.demo_array(d, key) for d in range(len(self.demos))])
 
     def vocabulary(self) -> list[str]:
         """Every language string the samples can carry (for the embedding cache)."""
@@ -390,12 +436,15 @@ class WindowDataset(Dataset):
         a demo is regenerated.
         """
         digest = hashlib.sha256()
-        for info in self.demos:  # a pack keeps names, metadata and actions verbatim: same hash
+        # a pack keeps names, metadata and actions verbatim: the same hash
+        for index, info in enumerate(self.demos):
             with h5py.File(self.paths[info.file_index], "r") as handle:
                 group = handle[f"data/{info.group}"]
                 digest.update(info.name.encode())
                 digest.update(str(group.attrs["comani"]).encode())
                 digest.update(np.ascontiguousarray(group["actions"][()]).tobytes())
+                if self.window_every[index] > 1:  # other windows; unchanged hash otherwise
+                    digest.update(f"windows every {self.window_every[index]}".encode())
         return digest.hexdigest()[:16]
 
     def source_datasets(self) -> list[dict[str, Any]]:

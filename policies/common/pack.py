@@ -101,10 +101,14 @@ def write_pack(sources: Sequence[str | Path], out: str | Path, *, split: str | N
     if any(p.resolve() == out.resolve() for p in paths):
         raise CoManiValueError(f"--out {out} is one of the inputs; write the pack to a new file")
     obs_keys = [k for k in keys if k != "progress"]
-    dataset = WindowDataset(paths, obs_keys=obs_keys, future_keys=(), split=split,
+    dataset = WindowDataset(paths, obs_keys=obs_keys, future_keys=(), split=split, n_obs=1,
                             include_ood=include_ood, exclude_ood_anywhere=exclude_ood_anywhere)
     if dataset.packs:
         raise CoManiValueError("the inputs include a pack; pack the original .hdf5 datasets")
+    if max(dataset.window_every) > 1:
+        raise CoManiValueError("the inputs store some of these keys at every N-th step only "
+                               "(add-obs --every); a pack holds every step: pack a dataset "
+                               "rendered without --every")
     source_list = [source_entry(p) for p in paths]
     source_index = {str(p): i for i, p in enumerate(paths)}
     language = _language_table(dataset, text_encoder)
