@@ -240,6 +240,30 @@ def test_area_sampling_weighs_surface_not_pixels():
     assert len(set(few_cubes)) == 32
 
 
+def test_area_sampling_groups_points_by_cube_exactly_as_rows_would():
+    """The cubes are grouped by one integer each (for speed); every stored point depends on
+    that grouping, so it must pick what grouping the (x, y, z) rows picks, draw for draw."""
+    from comani.sim.perception import AREA_VOXEL, area_sample
+
+    def by_rows(points, size, rng):
+        order = rng.permutation(len(points))
+        cells = np.floor(points[order] / AREA_VOXEL).astype(np.int64)
+        _, first = np.unique(cells, axis=0, return_index=True)
+        representatives = order[np.sort(first)]
+        if len(representatives) >= size:
+            return representatives[:size]
+        others = np.setdiff1d(order, representatives, assume_unique=True)
+        chosen = np.concatenate([representatives, others[: size - len(representatives)]])
+        return chosen[np.resize(rng.permutation(len(chosen)), size)]
+
+    source = np.random.default_rng(3)
+    for count in (1, 20, 33, 600, 5000):
+        points = source.normal((0.2, -0.4, 0.9), 0.04, (count, 3))  # negative cells too
+        for seed in range(10):
+            np.testing.assert_array_equal(area_sample(points, 32, np.random.default_rng(seed)),
+                                          by_rows(points, 32, np.random.default_rng(seed)))
+
+
 @pytest.mark.sim
 def test_a_hidden_entity_keeps_its_last_well_seen_points_moving_with_it(env):
     locator = Blindfold(erode_px=0)
