@@ -70,6 +70,19 @@ def test_windows_are_cut_at_the_stored_steps_and_equal_the_every_step_copys(tmp_
     assert windows.fingerprint() != reference.fingerprint()
 
 
+@pytest.mark.parametrize("bad", [0, -2, 1.5, "2"])
+def test_a_damaged_spacing_is_one_clear_error(tmp_path, bad):
+    import h5py
+
+    _, thin = _pair(tmp_path)
+    with h5py.File(thin, "r+") as handle:
+        handle["data/demo_0/obs/scene_points"].attrs["frame_every"] = bad
+    with pytest.raises(DatasetError, match="not a step count >= 1; re-render it"):
+        _windows(thin, lazy=True)
+    with Dataset(thin) as ds, pytest.raises(DatasetError, match="frame_every"):
+        ds.demo("demo_0")
+
+
 def test_a_spacing_that_does_not_divide_obs_stride_is_refused_with_the_fix(tmp_path):
     _, thin = _pair(tmp_path)
     with pytest.raises(DatasetFormatError, match="stored every 2 steps, which does not divide "

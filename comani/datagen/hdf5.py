@@ -228,7 +228,12 @@ def stored_rows(steps: int, every: int) -> int:
 
 def frame_every(array: h5py.Dataset) -> int:
     """N for an ``obs/<key>`` array stored at every N-th step (1: every step)."""
-    return int(array.attrs.get(FRAME_EVERY_ATTR, 1))
+    value = array.attrs.get(FRAME_EVERY_ATTR, 1)
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+        raise DatasetError(f"{array.file.filename}:{array.name} has {FRAME_EVERY_ATTR}="
+                           f"{value!r}, not a step count >= 1; re-render it with `comani "
+                           "dataset add-obs`")
+    return int(value)
 
 
 def check_demo(demo: Demo, where: str = "demo") -> None:
