@@ -149,9 +149,10 @@ def train(
     resolved = resolve_device(device)  # bad or unavailable devices fail before any data loads
     resolve_precision(precision, resolved)
     trainer = get_trainer(policy)
+    preset = _preset(policy, config)  # also refuses an unknown --config, before data loads
     if action_space is not None:
-        _check_action_space(policy, config, action_space)
-    config_fields = _checked_fields(policy, config, set_fields or [])
+        _check_action_space(policy, preset, action_space)
+    config_fields = _checked_fields(preset, set_fields or [])
     for path in data:  # one clear line for an unreadable file, before anything reads it
         check_readable(path)
     if init_from is not None:
@@ -193,13 +194,12 @@ def train(
         _export(checkpoint, export, half=True)
 
 
-def _checked_fields(policy: str, config: str, pairs: list[str]) -> dict[str, object]:
+def _checked_fields(preset: object | None, pairs: list[str]) -> dict[str, object]:
     """``--set`` pairs as config fields, checked against the preset before any data loads
     (a registered policy's; a plug-in trainer without registered configs checks its own)."""
     from comani.policy_registry import parse_policy_args
 
     fields = parse_policy_args(pairs, option="--set")
-    preset = _preset(policy, config)
     if fields and preset is not None:
         from policies.common.config import checked_overrides
 
@@ -224,12 +224,11 @@ def _preset(policy: str, config: str) -> object | None:
     return presets[config]
 
 
-def _check_action_space(policy: str, config: str, action_space: str) -> None:
+def _check_action_space(policy: str, preset: object | None, action_space: str) -> None:
     """``--action-space`` sets the config field ``action_space``: refuse it for a policy whose
     config has none, and bad values, before any data loads."""
     from policies.baselines.configuration import ACTION_SPACES
 
-    preset = _preset(policy, config)
     if preset is not None and not hasattr(preset, "action_space"):
         raise typer.BadParameter(f"{policy} has no action space to choose (its config has no "
                                  "action_space field); --action-space is for the baselines",

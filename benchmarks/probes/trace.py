@@ -32,7 +32,8 @@ def traced(obs):
 
 policy.infer = traced
 with make_env("mod") as env:
-    start = env.reset(task, init) and env.world_state()
+    env.reset(task, init)
+    start = env.world_state()
     subtask = task.subtasks[0]
     print(f"{task.instruction} (Mod {index}, init {init}): patient {subtask.patient.value} at "
           f"{np.round(start.poses[subtask.patient].pos, 3)}, target {subtask.target.value} at "

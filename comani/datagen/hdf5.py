@@ -91,7 +91,7 @@ class Demo:
     def num_samples(self) -> int:
         return len(self.actions)
 
-    def stored_steps(self, key: str) -> int:
+    def obs_rows(self, key: str) -> int:
         """How many rows ``obs/<key>`` has: one per step, or per N-th step (0, N, 2N, ...)."""
         return stored_rows(self.num_samples, self.obs_every.get(key, 1))
 
@@ -256,10 +256,10 @@ def check_demo(demo: Demo, where: str = "demo") -> None:
             problems.append(f"obs/{key} is stored every {every} steps; only the optional "
                             f"observations ({', '.join(OPTIONAL_OBS)}) may skip steps (N >= 1)")
     for key, value in demo.obs.items():
-        if key not in REQUIRED_OBS and len(value) != demo.stored_steps(key):
+        if key not in REQUIRED_OBS and len(value) != demo.obs_rows(key):
             every = demo.obs_every.get(key, 1)
             expected = (f"{n}" if every == 1 else
-                        f"{demo.stored_steps(key)} (steps 0, {every}, ... of {n})")
+                        f"{demo.obs_rows(key)} (steps 0, {every}, ... of {n})")
             problems.append(f"obs/{key} has {len(value)} steps, expected {expected}")
     try:
         DemoMeta.from_attrs(demo.meta)

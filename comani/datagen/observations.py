@@ -338,10 +338,10 @@ def add_observations(src: str | Path, out: str | Path, keys: Sequence[str],
             for name, obs in zip(names, _rendered(job, dataset, names, workers), strict=True):
                 demo = dataset.demo(name)
                 demo.obs.update(obs)
-                demo.obs_every.update({key: every for key in keys if every > 1})
-                for key in keys:  # re-rendered at every step: any earlier thinning is gone
-                    if every == 1:
-                        demo.obs_every.pop(key, None)
+                for key in keys:  # re-rendered: the spacing is this run's, whatever it was
+                    demo.obs_every.pop(key, None)
+                    if every > 1:
+                        demo.obs_every[key] = every
                 writer.add(demo, valid=name in valid)
                 steps += demo.num_samples
                 if on_demo is not None:

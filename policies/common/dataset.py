@@ -337,12 +337,12 @@ class WindowDataset(Dataset):
                  if array_path(key) in group}
         every = {key: n for key, n in every.items() if n > 1}
         for key in (*self.future_keys, *self.start_keys):
-            if array_path(key) in group and frame_every(group[array_path(key)]) > 1:
+            spacing = frame_every(group[array_path(key)]) if array_path(key) in group else 1
+            if spacing > 1:
                 raise DatasetFormatError(f"{where}: '{array_path(key)}' is stored every "
-                                         f"{frame_every(group[array_path(key)])} steps, but this "
-                                         "policy reads it as a future or subtask-start frame; "
-                                         "render it at every step (comani dataset add-obs "
-                                         "without --every)")
+                                         f"{spacing} steps, but this policy reads it as a "
+                                         "future or subtask-start frame; render it at every "
+                                         "step (comani dataset add-obs without --every)")
         if len(set(every.values())) > 1:
             raise DatasetFormatError(f"{where}: observations stored at different spacings "
                                      f"({every}); render them with one --every")
