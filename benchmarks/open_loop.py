@@ -245,8 +245,10 @@ def main(argv: list[str] | None = None) -> int:
     if swap:
         where = ("re-rendered with another demonstration's object placements" if
                  "objects" in swap else "from another demonstration")
+        growth = result["position_error_swapped_m"] / result["position_error_m"]
         print(f"with {', '.join(result['swapped_keys'])} {where}: "
-              f"{100 * result['position_error_swapped_m']:.1f} cm")
+              f"{100 * result['position_error_swapped_m']:.1f} cm ({growth:.2f}x its own; "
+              "near 1: the policy does not read them)")
     if "progress_mae" in result:
         print(f"progress head: mean absolute error {result['progress_mae']:.3f} against the "
               "dataset's progress labels")

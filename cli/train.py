@@ -231,7 +231,7 @@ def _check_action_space(policy: str, preset: object | None, action_space: str) -
 
     if preset is not None and not hasattr(preset, "action_space"):
         raise typer.BadParameter(f"{policy} has no action space to choose (its config has no "
-                                 "action_space field); --action-space is for the baselines",
+                                 "action_space field); drop --action-space for it",
                                  param_hint="'--action-space'")
     if action_space not in ACTION_SPACES:
         raise typer.BadParameter(f"{action_space!r} is not an action space; choose one of: "

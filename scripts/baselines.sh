@@ -81,7 +81,8 @@ train)
         shift $(($# < 2 ? $# : 2))  # the two just trained (or the last one)
     done
     ;;
-check)  # a model that does not fit its own data (CbF's first run) or ignores where the objects are (DP3) is not worth an evaluation
+check)  # refuses a model that does not fit its own data (CbF's first run); prints how much its
+        # error grows with another scene (DP3's barely did: it ignores where the objects are)
     no_seq check
     for name in "$@"; do
         "$PYTHON" benchmarks/open_loop.py --policy "$name" --checkpoint "$(train_dir "$name")" \

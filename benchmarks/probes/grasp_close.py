@@ -1,0 +1,75 @@
+"""Probe behind a number in the docs (see benchmarks/probes/README.md); run from the repo root.
+
+Closed-loop grasp error at the close (issue 15, item 6): a policy and the scripted expert play
+the same CoMani-Mod episodes (same task, initial state, seed); at each one's first gripper close
+command the TCP's offset from the patient is read from the simulator, and the policy's offset
+is compared with the expert's on the same episode (height: |dz|; horizontal: distance).
+
+    python benchmarks/probes/grasp_close.py POLICY CHECKPOINT [INITS_PER_TASK]
+"""
+import sys
+
+import numpy as np
+
+sys.path.insert(0, ".")
+from comani.evaluation.rollout import run_episode
+from comani.policy_registry import make_policy
+from comani.sim.env import make_env
+from comani.tasks import Suite, Task, suite_tasks
+
+
+def offset_at_first_close(env, policy, task: Task, init: int) -> tuple[np.ndarray | None, bool]:
+    """TCP minus patient position at the step whose command first closes the gripper (None:
+    it never closed), and whether the episode succeeded."""
+    patient = task.subtasks[0].patient
+    step, seen = env.step, {}
+
+    def watched(action):
+        obs, info = step(action)
+        if "offset" not in seen and float(np.asarray(action)[6]) > 0:
+            world = info["world"]
+            seen["offset"] = np.asarray(world.eef.pos) - np.asarray(world.poses[patient].pos)
+        return obs, info
+
+    env.step = watched
+    try:
+        result = run_episode(env, policy, task, init)
+    finally:
+        env.step = step
+    return seen.get("offset"), bool(result.success)
+
+
+def main() -> None:
+    name, checkpoint = sys.argv[1], sys.argv[2]
+    inits = int(sys.argv[3]) if len(sys.argv) > 3 else 2
+    players = {"expert": make_policy("scripted"), name: make_policy(name, checkpoint=checkpoint)}
+    rows = []
+    with make_env("mod") as env:
+        for task in suite_tasks(Suite.MOD):
+            for init in range(inits):
+                found = {who: offset_at_first_close(env, player, task, init)
+                         for who, player in players.items()}
+                rows.append((task, init, found))
+                (e, _), (o, ok) = found["expert"], found[name]
+                said = "never closed" if o is None else (
+                    f"dz {1e3 * (o[2] - e[2]):+6.1f} mm, horizontal "
+                    f"{1e3 * np.linalg.norm(o[:2] - e[:2]):5.1f} mm")
+                print(f"Mod {task.paper_index.value:2d} init {init}: {name} {said} "
+                      f"(success {ok}); expert dz {1e3 * e[2]:+.1f} mm above the patient's origin",
+                      flush=True)
+    closed = [f for _, _, f in rows if f[name][0] is not None]
+    print(f"{name}: closed in {len(closed)} of {len(rows)} episodes; against the expert on the "
+          "same episode:")
+    for label, group in (("all", closed), ("succeeded", [f for f in closed if f[name][1]]),
+                         ("failed", [f for f in closed if not f[name][1]])):
+        if not group:
+            continue
+        e, o = (np.array([f[who][0] for f in group]) for who in ("expert", name))
+        dz, dxy = np.abs(o[:, 2] - e[:, 2]) * 1e3, np.linalg.norm(o[:, :2] - e[:, :2], axis=1) * 1e3
+        print(f"  {label:9s} ({len(group):2d}): height |dz| median {np.median(dz):5.1f} mm "
+              f"(mean {dz.mean():5.1f}), horizontal median {np.median(dxy):5.1f} mm "
+              f"(mean {dxy.mean():5.1f})")
+
+
+if __name__ == "__main__":
+    main()
