@@ -140,6 +140,7 @@ def train(
     from comani.policy_registry import get_trainer
     from policies.common.dataset import check_readable
     from policies.common.provenance import (
+        training_cadence_warnings,
         training_leakage_warnings,
         training_perception_warnings,
     )
@@ -163,6 +164,10 @@ def train(
         typer.echo(f"warning: {line}: `comani evaluate` will refuse the model (or mark its "
                    "records, with --allow-perception-mismatch); regenerate the data with this "
                    "version's `comani generate`", err=True)
+    for line in training_cadence_warnings(data):
+        typer.echo(f"warning: {line} (`comani generate --points-every`): the model learns from "
+                   "points the evaluator never shows it; for a result, generate with the "
+                   "default --points-every 1", err=True)
     for line in training_leakage_warnings(data):
         typer.echo(f"leaving out {line}" if exclude_ood_anywhere else
                    f"warning: the data trains {line}: evaluating this checkpoint on that OOD "

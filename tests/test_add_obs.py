@@ -239,7 +239,7 @@ def test_add_obs_re_perceives_tracks_as_the_source_was_perceived(tmp_path, monke
     src = tmp_path / "mod.hdf5"
     env_args = {"env_name": "CoMani-mod", "type": 1,
                 "env_kwargs": {"suite": "mod", "control": "absolute", "image_size": 32},
-                "perception": perception_provenance("refresh:share=0.5")}
+                "perception": perception_provenance("refresh:share=0.5", points_every=5)}
     base = make_demo(task_index=0, length=3, seed=0)
     with DatasetWriter(src, env_args=env_args, suite="mod", scene_set_version="t") as writer:
         writer.add(Demo(actions=base.actions, states=states, obs=base.obs, meta=base.meta,
@@ -257,3 +257,6 @@ def test_add_obs_re_perceives_tracks_as_the_source_was_perceived(tmp_path, monke
     observations.add_observations(src, out, [], point_mode="track")
     assert [p.refresh_share for p in built] == [0.5] and built[0].mode == "track"
     assert observations.recorded_perception(out)["spec"] == "refresh:share=0.5"
+    # the source's points were carried between every 5th step; the tracks are perceived anew
+    assert observations.recorded_perception(src)["perceived_every"] == 5
+    assert "perceived_every" not in observations.recorded_perception(out)

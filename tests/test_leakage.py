@@ -398,6 +398,36 @@ def test_packs_keep_the_perception_version_and_train_warns_about_stale_files(
         assert line.startswith(str(path)) and f"perception v{PERCEPTION_VERSION - 1}" in line
 
 
+def test_points_perceived_every_k_steps_are_recorded_and_train_warns(tmp_path: Path) -> None:
+    """``comani generate --points-every K`` carries points between perceived steps: the file
+    says so (only then), packs and checkpoints keep it, and training warns once per file."""
+    import h5py
+
+    from comani.datagen.simgen import env_args
+    from comani.sim.perception_spec import PERCEPTION_VERSION
+    from policies.common.pack import write_pack
+    from policies.common.provenance import training_cadence_warnings
+
+    assert "perceived_every" not in env_args(Suite.MOD, 128)["perception"]
+    assert env_args(Suite.MOD, 128, points_every=5)["perception"]["perceived_every"] == 5
+    every, exact = (write_synthetic_dataset(tmp_path / f"{name}.hdf5",
+                                            parse_task_list("0,1", Suite.MOD), demos_per_task=3,
+                                            length=12) for name in ("every5", "exact"))
+    for path, k in ((every, 5), (exact, 1)):
+        with h5py.File(path, "r+") as handle:
+            handle["data"].attrs["env_args"] = json.dumps(
+                env_args(Suite.MOD, 128, points_every=k))
+    pack = write_pack([every], tmp_path / "every5.pack.hdf5", text_encoder="fake").path
+    sources = WindowDataset(pack, obs_keys=("actor_points",), n_obs=2,
+                            horizon=2).source_datasets()
+    assert [s["perceived_every"] for s in sources] == [5]
+    assert [s["perception_version"] for s in sources] == [PERCEPTION_VERSION]
+    assert training_cadence_warnings([exact]) == []
+    for path in (every, pack):
+        (line,) = training_cadence_warnings([path])
+        assert line.startswith(str(path)) and "every 5 steps" in line
+
+
 def test_cli_refuses_a_stale_perception_checkpoint_in_one_line(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from cli.main import main

@@ -3,7 +3,8 @@
 Closed-loop grasp error at the close (issue 15, item 6): a policy and the scripted expert play
 the same CoMani-Mod episodes (same task, initial state, seed); at each one's first gripper close
 command the TCP's offset from the patient is read from the simulator, and the policy's offset
-is compared with the expert's on the same episode (height: |dz|; horizontal: distance).
+is compared with the expert's on the same episode (height: |dz| and the signed mean; horizontal:
+distance), over all episodes, by outcome, and by patient and outcome.
 
     python benchmarks/probes/grasp_close.py POLICY CHECKPOINT [INITS_PER_TASK]
 """
@@ -60,14 +61,19 @@ def main() -> None:
     closed = [f for _, _, f in rows if f[name][0] is not None]
     print(f"{name}: closed in {len(closed)} of {len(rows)} episodes; against the expert on the "
           "same episode:")
-    for label, group in (("all", closed), ("succeeded", [f for f in closed if f[name][1]]),
-                         ("failed", [f for f in closed if not f[name][1]])):
+    patients = sorted({task.subtasks[0].patient.value for task, _, _ in rows})
+    by_patient = [(f"{patient} {outcome}", [
+        f for task, _, f in rows if f[name][0] is not None
+        and task.subtasks[0].patient.value == patient and f[name][1] == won])
+        for patient in patients for outcome, won in (("succeeded", True), ("failed", False))]
+    for label, group in [("all", closed), ("succeeded", [f for f in closed if f[name][1]]),
+                         ("failed", [f for f in closed if not f[name][1]]), *by_patient]:
         if not group:
             continue
         e, o = (np.array([f[who][0] for f in group]) for who in ("expert", name))
-        dz, dxy = np.abs(o[:, 2] - e[:, 2]) * 1e3, np.linalg.norm(o[:, :2] - e[:, :2], axis=1) * 1e3
-        print(f"  {label:9s} ({len(group):2d}): height |dz| median {np.median(dz):5.1f} mm "
-              f"(mean {dz.mean():5.1f}), horizontal median {np.median(dxy):5.1f} mm "
+        dz, dxy = (o[:, 2] - e[:, 2]) * 1e3, np.linalg.norm(o[:, :2] - e[:, :2], axis=1) * 1e3
+        print(f"  {label:22s} ({len(group):2d}): height |dz| median {np.median(abs(dz)):5.1f} mm "
+              f"(mean dz {dz.mean():+5.1f}), horizontal median {np.median(dxy):5.1f} mm "
               f"(mean {dxy.mean():5.1f})")
 
 

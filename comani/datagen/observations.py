@@ -323,8 +323,9 @@ def add_observations(src: str | Path, out: str | Path, keys: Sequence[str],
         entity_keys: tuple[str, ...] = ()
         if point_mode is not None:
             entity_keys = tuple(sorted(ENTITY_POINT_KEYS))
-            env_args["perception"] = {**dict(env_args.get("perception") or {}),
-                                      "point_mode": point_mode}
+            recorded = dict(env_args.get("perception") or {})
+            recorded.pop("perceived_every", None)  # re-perceived here at every step
+            env_args["perception"] = {**recorded, "point_mode": point_mode}
         meta = {k: v for k, v in dataset.meta.items() if k not in _WRITER_META}
         meta["obs_added"] = {"keys": [*keys, *entity_keys], "from": str(src),
                              **({"every": every} if every > 1 else {})}

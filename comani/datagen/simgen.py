@@ -73,20 +73,24 @@ def env_suite(suite: Suite) -> Suite:
     return Suite.MOD if suite is Suite.SEQ else suite
 
 
-def env_args(suite: Suite, image_size: int, perception: str | None = None) -> dict[str, Any]:
+def env_args(suite: Suite, image_size: int, perception: str | None = None,
+             points_every: int = 1) -> dict[str, Any]:
     """robomimic's ``env_args``: enough to rebuild the env with ``comani.sim.make_env``, and
     the perception that made the points (its version marks datasets of an older perception;
     its ``spec`` the ``--perception`` setting, which the evaluator then perceives with)."""
     return {"env_name": f"CoMani-{suite.value}", "type": 1,
             "env_kwargs": {"suite": env_suite(suite).value, "control": "absolute",
                            "image_size": int(image_size), "camera": False},
-            "perception": perception_provenance(perception)}
+            "perception": perception_provenance(perception, points_every)}
 
 
-def perception_provenance(perception: str | None = None) -> dict[str, Any]:
+def perception_provenance(perception: str | None = None, points_every: int = 1
+                          ) -> dict[str, Any]:
     """How the dataset's points were perceived (``perception``: a ``--perception`` spec, the
     default when None); datasets without it predate perception v2 (shoulder camera only,
-    per-step sampling with replacement) and are superseded."""
+    per-step sampling with replacement) and are superseded. ``perceived_every`` (present only
+    when above 1: ``comani generate --points-every K``) says the points were perceived at every
+    K-th step and carried with their objects in between, so they are not all the evaluator's."""
     from comani.sim.perception import (
         DEFAULT_VIEWS,
         MIN_VISIBLE_PIXELS,
@@ -98,7 +102,8 @@ def perception_provenance(perception: str | None = None) -> dict[str, Any]:
     spec = parse_perception(perception)
     return {"version": PERCEPTION_VERSION, "spec": spec.name,
             "views": list(spec.views or DEFAULT_VIEWS),
-            "min_visible_pixels": MIN_VISIBLE_PIXELS, "cadence_stride": POLICY_CALL_STRIDE}
+            "min_visible_pixels": MIN_VISIBLE_PIXELS, "cadence_stride": POLICY_CALL_STRIDE,
+            **({"perceived_every": int(points_every)} if int(points_every) > 1 else {})}
 
 
 @dataclass
@@ -269,7 +274,7 @@ class MimicGenFactory:
 
     def env_args(self) -> dict[str, Any]:
         """The ``env_args`` every file this factory writes carries."""
-        return env_args(self.suite, self.image_size, self.perception)
+        return env_args(self.suite, self.image_size, self.perception, self.points_every)
 
     # ---------------------------------------------------------------- sources
     def sources(self, task: Task) -> list[SourceDemo]:

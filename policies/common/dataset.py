@@ -484,13 +484,16 @@ def source_entry(path: str | os.PathLike[str]) -> dict[str, Any]:
     inside it), ``sha256`` and, when the file records them, ``perception_version`` (the
     evaluator refuses a model whose points another perception version made) and
     ``perception_spec`` (the ``--perception`` setting it then perceives with by default;
-    comani.provenance)."""
+    comani.provenance), and ``perceived_every`` for points perceived only every K-th step
+    (``comani generate --points-every K``)."""
     entry: dict[str, Any] = {"path": portable_path(path), "sha256": file_sha256(path)}
     perceived = recorded_perception(path)
     if isinstance(perceived.get("version"), int):
         entry["perception_version"] = perceived["version"]
     if isinstance(perceived.get("spec"), str):
         entry["perception_spec"] = perceived["spec"]
+    if isinstance(perceived.get("perceived_every"), int):
+        entry["perceived_every"] = perceived["perceived_every"]
     return entry
 
 

@@ -107,3 +107,25 @@ def training_perception_warnings(paths: Iterable[str | Path]) -> list[str]:
                          f"{', '.join(f'v{v}' for v in stale)}, this CoMani perceives with "
                          f"v{PERCEPTION_VERSION}")
     return lines
+
+
+def training_cadence_warnings(paths: Iterable[str | Path]) -> list[str]:
+    """One line per training file whose entity points were perceived only every K-th step and
+    carried with their objects in between (``comani generate --points-every K``): most of its
+    frames are not what the evaluator would perceive there."""
+    import h5py
+
+    from comani.datagen.hdf5 import recorded_perception
+    from policies.common.dataset import read_pack_header
+
+    lines = []
+    for path in paths:
+        with h5py.File(path, "r") as handle:
+            pack = read_pack_header(handle)
+        every = ({s.get("perceived_every") for s in pack["sources"]} if pack is not None
+                 else {recorded_perception(path).get("perceived_every")})
+        carried = sorted(k for k in every if isinstance(k, int) and k > 1)
+        if carried:
+            lines.append(f"{path} holds entity points perceived every "
+                         f"{' / '.join(str(k) for k in carried)} steps and carried in between")
+    return lines
