@@ -13,7 +13,9 @@ import sys
 import numpy as np
 
 sys.path.insert(0, ".")
-from comani.evaluation.rollout import run_episode
+sys.path.insert(0, "benchmarks")
+from closed_loop_following import first_close
+
 from comani.policy_registry import make_policy
 from comani.sim.env import make_env
 from comani.tasks import Suite, Task, suite_tasks
@@ -22,22 +24,8 @@ from comani.tasks import Suite, Task, suite_tasks
 def offset_at_first_close(env, policy, task: Task, init: int) -> tuple[np.ndarray | None, bool]:
     """TCP minus patient position at the step whose command first closes the gripper (None:
     it never closed), and whether the episode succeeded."""
-    patient = task.subtasks[0].patient
-    step, seen = env.step, {}
-
-    def watched(action):
-        obs, info = step(action)
-        if "offset" not in seen and float(np.asarray(action)[6]) > 0:
-            world = info["world"]
-            seen["offset"] = np.asarray(world.eef.pos) - np.asarray(world.poses[patient].pos)
-        return obs, info
-
-    env.step = watched
-    try:
-        result = run_episode(env, policy, task, init)
-    finally:
-        env.step = step
-    return seen.get("offset"), bool(result.success)
+    close = first_close(env, policy, task, init)
+    return (None if close.tcp is None else close.tcp - close.patient_at_close), close.success
 
 
 def main() -> None:

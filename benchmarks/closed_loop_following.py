@@ -1,0 +1,178 @@
+"""Closed-loop object following: does a policy close its gripper where the patient is?
+
+The open-loop checks (``open_loop.py --swap``, ``object_following.py``) feed stored windows, in
+which the TCP's own motion already says where the demonstration went, so a policy that plays one
+path whatever the scene can pass them (DP3 did; results/README.md). This one plays CoMani-Mod
+episodes from a task's matched initial states, whose patient stands somewhere else in each, and
+reads from the simulator where the TCP is at the policy's first close command. Across the
+initial states of a task it regresses the TCP's horizontal position at the close on the
+patient's at reset (each task centred on its own means, then pooled):
+
+* **slope ~ 1**, small residual: the policy goes where the patient is (the scripted expert,
+  played from the same initial states, is reported beside it as the reference);
+* **slope ~ 0**: it closes in one place whatever the scene: a positional shortcut.
+
+Also reported: episodes that never closed, and the policy's closing point against the expert's
+on the same episode (height and horizontal distance). Results go to
+``benchmarks/results/closed_loop_following-<policy>-<time>.json``.
+
+    python benchmarks/closed_loop_following.py --policy dp3 \\
+        --checkpoint policies/baselines/dp3/checkpoints/dp3-small-mod.pt --tasks 0,4,8 --inits 6
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:  # run as a script from anywhere
+    sys.path.insert(0, str(REPO))
+
+
+@dataclass(frozen=True)
+class Close:
+    """Where one episode's first close command happened (``tcp`` None: it never closed)."""
+
+    patient: np.ndarray  # the patient's position at reset
+    tcp: np.ndarray | None  # the TCP's position at the step of the first close command
+    success: bool
+    patient_at_close: np.ndarray | None = None  # the patient's position at that step
+
+
+def first_close(env: Any, policy: Any, task: Any, init: int, seed: int = 0) -> Close:
+    """Play one episode of ``task`` from initial state ``init`` and note its first close."""
+    from comani.evaluation.rollout import run_episode
+
+    patient = task.subtasks[0].patient
+    step, seen = env.step, {}
+
+    def watched(action: np.ndarray) -> Any:
+        obs, info = step(action)
+        if "tcp" not in seen and float(np.asarray(action)[6]) > 0:
+            world = info["world"]
+            seen["tcp"] = np.array(world.eef.pos, dtype=float)
+            seen["patient"] = np.array(world.poses[patient].pos, dtype=float)
+        return obs, info
+
+    env.step = watched
+    try:
+        result = run_episode(env, policy, task, init, seed=seed)
+    finally:
+        env.step = step
+    start = np.array(result.trajectory[0].poses[patient].pos, dtype=float)
+    return Close(start, seen.get("tcp"), bool(result.success), seen.get("patient"))
+
+
+def following_slope(groups: list[list[Close]]) -> dict[str, float | int | None]:
+    """Least-squares slope of the closing TCP's horizontal position on the patient's, each
+    group (one task) centred on its own means, and the residual's RMS (m)."""
+    patients, tcps = [], []
+    for group in groups:
+        closed = [c for c in group if c.tcp is not None]
+        if len(closed) < 2:
+            continue
+        p = np.array([c.patient[:2] for c in closed])
+        t = np.array([c.tcp[:2] for c in closed])
+        patients.append(p - p.mean(axis=0))
+        tcps.append(t - t.mean(axis=0))
+    if not patients:
+        return {"slope": None, "residual_m": None, "episodes": 0}
+    p, t = np.concatenate(patients), np.concatenate(tcps)
+    slope = float(np.sum(p * t) / np.sum(p * p))
+    residual = float(np.sqrt(np.mean(np.sum((t - slope * p) ** 2, axis=1))))
+    return {"slope": slope, "residual_m": residual, "episodes": len(p),
+            "patient_spread_m": float(np.sqrt(np.mean(np.sum(p * p, axis=1))))}
+
+
+def closed_loop_following(policy: Any, tasks: list[Any], inits: int,
+                          reference: Any | None = None) -> dict[str, Any]:
+    """The slope (see module doc) of ``policy`` and, if given, of ``reference`` on the same
+    episodes, with each episode's closing point against the reference's."""
+    from comani.protocol import STATE_KEYS
+    from comani.sim import make_env
+
+    players = {"policy": policy, **({"reference": reference} if reference is not None else {})}
+    closes: dict[str, list[list[Close]]] = {who: [] for who in players}
+    for who, player in players.items():
+        with make_env("mod", control=getattr(player, "control", "absolute"), seed=0) as env:
+            env.set_observation_keys(frozenset(getattr(player, "observation_keys", ()))
+                                     | STATE_KEYS)
+            for task in tasks:
+                closes[who].append([first_close(env, player, task, k) for k in range(inits)])
+    result: dict[str, Any] = {"tasks": [t.paper_index.value for t in tasks], "inits": inits,
+                              "following": {}}
+    for who, groups in closes.items():
+        episodes = [c for g in groups for c in g]
+        result["following"][who] = {**following_slope(groups),
+                       "never_closed": sum(c.tcp is None for c in episodes),
+                       "success_rate": float(np.mean([c.success for c in episodes]))}
+    if reference is not None:
+        pairs = [(a.tcp, b.tcp) for ga, gb in zip(closes["policy"], closes["reference"],
+                                                  strict=True)
+                 for a, b in zip(ga, gb, strict=True) if a.tcp is not None and b.tcp is not None]
+        if pairs:
+            own, ref = (np.array(side) for side in zip(*pairs, strict=True))
+            result["against_reference"] = {
+                "episodes": len(pairs),
+                "height_abs_mm_median": float(np.median(np.abs(own[:, 2] - ref[:, 2])) * 1e3),
+                "horizontal_mm_median": float(
+                    np.median(np.linalg.norm(own[:, :2] - ref[:, :2], axis=1)) * 1e3)}
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--policy", default="graphpoint")
+    parser.add_argument("--checkpoint", default=None,
+                        help="default: the policy's own (GraphPoint: the shipped checkpoint)")
+    parser.add_argument("--tasks", default="0,4,8",
+                        help="CoMani-Mod paper indices (default: one task per patient)")
+    parser.add_argument("--inits", type=int, default=6, help="initial states per task")
+    parser.add_argument("--no-reference", action="store_true",
+                        help="skip the scripted expert's run on the same episodes")
+    parser.add_argument("--policy-arg", action="append", default=[],
+                        help="KEY=VALUE for the policy factory, as in comani evaluate")
+    parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
+    args = parser.parse_args(argv)
+
+    from comani.benchmark_results import write_benchmark_result
+    from comani.tasks import PaperIndex, Suite, get_task
+    from policies.registry import default_checkpoint, make_policy, parse_policy_args
+
+    kwargs = parse_policy_args(args.policy_arg)
+    if args.checkpoint:
+        kwargs["checkpoint"] = args.checkpoint
+    policy = make_policy(args.policy, **kwargs)
+    reference = None if args.no_reference else make_policy("scripted")
+    tasks = [get_task(Suite.MOD, PaperIndex(Suite.MOD, int(i))) for i in args.tasks.split(",")]
+    start = time.perf_counter()
+    result = closed_loop_following(policy, tasks, args.inits, reference)
+    result.update(policy=args.policy, policy_args=args.policy_arg,
+                  checkpoint=args.checkpoint or default_checkpoint(args.policy, **kwargs),
+                  wall_s=round(time.perf_counter() - start, 1))
+    path = write_benchmark_result("closed_loop_following", result, args.out, tag=args.policy)
+    for who, row in result["following"].items():
+        name = args.policy if who == "policy" else "scripted expert"
+        slope = "n/a" if row["slope"] is None else f"{row['slope']:.2f}"
+        residual = ("" if row["residual_m"] is None
+                    else f", residual {100 * row['residual_m']:.1f} cm")
+        print(f"{name}: following slope {slope}{residual} over {row['episodes']} closes "
+              f"({row['never_closed']} episodes never closed; SR {100 * row['success_rate']:.0f}%)")
+    if "against_reference" in result:
+        against = result["against_reference"]
+        print(f"closing point against the expert's on the same episode: height "
+              f"{against['height_abs_mm_median']:.1f} mm, horizontal "
+              f"{against['horizontal_mm_median']:.1f} mm (medians, {against['episodes']} pairs)")
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
