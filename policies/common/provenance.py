@@ -85,22 +85,32 @@ def training_leakage_warnings(paths: Iterable[str | Path]) -> list[str]:
     return ood_elsewhere({"trained_tasks": trained})
 
 
+def _recorded_perceptions(path: str | Path) -> list[dict[str, Any]]:
+    """How the points of ``path`` were perceived, one entry per source file (a pack names the
+    files it was packed from), in :func:`policies.common.dataset.source_entry`'s keys."""
+    import h5py
+
+    from comani.datagen.hdf5 import recorded_perception
+    from policies.common.dataset import read_pack_header
+
+    with h5py.File(path, "r") as handle:
+        pack = read_pack_header(handle)
+    if pack is not None:
+        return [dict(source) for source in pack["sources"]]
+    perceived = recorded_perception(path)
+    return [{"perception_version": perceived.get("version"),
+             "perceived_every": perceived.get("perceived_every")}]
+
+
 def training_perception_warnings(paths: Iterable[str | Path]) -> list[str]:
     """One line per training file whose points another perception version made than this
     CoMani's (``comani evaluate`` refuses the model it trains); files that do not record a
     version (perception v1, synthetic data) pass unremarked."""
-    import h5py
-
-    from comani.datagen.hdf5 import recorded_perception
     from comani.sim.perception_spec import PERCEPTION_VERSION
-    from policies.common.dataset import read_pack_header
 
     lines = []
     for path in paths:
-        with h5py.File(path, "r") as handle:
-            pack = read_pack_header(handle)
-        versions = ({s.get("perception_version") for s in pack["sources"]} if pack is not None
-                    else {recorded_perception(path).get("version")})
+        versions = {s.get("perception_version") for s in _recorded_perceptions(path)}
         stale = sorted(v for v in versions if isinstance(v, int) and v != PERCEPTION_VERSION)
         if stale:
             lines.append(f"{path} holds points of perception "
@@ -113,17 +123,9 @@ def training_cadence_warnings(paths: Iterable[str | Path]) -> list[str]:
     """One line per training file whose entity points were perceived only every K-th step and
     carried with their objects in between (``comani generate --points-every K``): most of its
     frames are not what the evaluator would perceive there."""
-    import h5py
-
-    from comani.datagen.hdf5 import recorded_perception
-    from policies.common.dataset import read_pack_header
-
     lines = []
     for path in paths:
-        with h5py.File(path, "r") as handle:
-            pack = read_pack_header(handle)
-        every = ({s.get("perceived_every") for s in pack["sources"]} if pack is not None
-                 else {recorded_perception(path).get("perceived_every")})
+        every = {s.get("perceived_every") for s in _recorded_perceptions(path)}
         carried = sorted(k for k in every if isinstance(k, int) and k > 1)
         if carried:
             lines.append(f"{path} holds entity points perceived every "
