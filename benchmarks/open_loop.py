@@ -245,10 +245,11 @@ def main(argv: list[str] | None = None) -> int:
     if swap:
         where = ("re-rendered with another demonstration's object placements" if
                  "objects" in swap else "from another demonstration")
-        growth = result["position_error_swapped_m"] / result["position_error_m"]
+        own = result["position_error_m"]
+        growth = (f" ({result['position_error_swapped_m'] / own:.2f}x its own; near 1: the "
+                  "policy does not read them)") if own > 0 else ""
         print(f"with {', '.join(result['swapped_keys'])} {where}: "
-              f"{100 * result['position_error_swapped_m']:.1f} cm ({growth:.2f}x its own; "
-              "near 1: the policy does not read them)")
+              f"{100 * result['position_error_swapped_m']:.1f} cm{growth}")
     if "progress_mae" in result:
         print(f"progress head: mean absolute error {result['progress_mae']:.3f} against the "
               "dataset's progress labels")

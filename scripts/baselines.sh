@@ -82,7 +82,8 @@ train)
     done
     ;;
 check)  # refuses a model that does not fit its own data (CbF's first run); prints how much its
-        # error grows with another scene (DP3's barely did: it ignores where the objects are)
+        # error grows with another scene and, for Mod models, whether in closed loop it closes
+        # where the patient is (DP3's slope 0.01: it ignores where the objects are)
     no_seq check
     for name in "$@"; do
         "$PYTHON" benchmarks/open_loop.py --policy "$name" --checkpoint "$(train_dir "$name")" \
@@ -95,6 +96,10 @@ check)  # refuses a model that does not fit its own data (CbF's first run); prin
             "$PYTHON" benchmarks/diffusion_fit.py --policy "$name" --checkpoint "$(train_dir "$name")" \
                 --data "$(data_of "$name")" ;;
         esac
+        if [ "$SUITE" = mod ]; then  # closed loop: does it close where the patient is? (slope ~1)
+            "$PYTHON" benchmarks/closed_loop_following.py --policy "$name" \
+                --checkpoint "$(train_dir "$name")" --tasks 0,4,8 --inits 6
+        fi
     done
     ;;
 export)
