@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -92,9 +93,11 @@ def following_slope(groups: list[list[Close]]) -> dict[str, float | int | None]:
 
 
 def closed_loop_following(policy: Any, tasks: list[Any], inits: int,
-                          reference: Any | None = None) -> dict[str, Any]:
+                          reference: Any | None = None,
+                          progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """The slope (see module doc) of ``policy`` and, if given, of ``reference`` on the same
-    episodes, with each episode's closing point against the reference's."""
+    episodes, with each episode's closing point against the reference's; ``progress`` gets a
+    line per task played."""
     from comani.protocol import STATE_KEYS
     from comani.sim import make_env
 
@@ -106,6 +109,10 @@ def closed_loop_following(policy: Any, tasks: list[Any], inits: int,
                                      | STATE_KEYS)
             for task in tasks:
                 closes[who].append([first_close(env, player, task, k) for k in range(inits)])
+                if progress is not None:
+                    closed = sum(c.tcp is not None for c in closes[who][-1])
+                    progress(f"{who}: Mod {task.paper_index.value}, {inits} episodes, "
+                             f"{closed} closed")
     result: dict[str, Any] = {"tasks": [t.paper_index.value for t in tasks], "inits": inits,
                               "following": {}}
     for who, groups in closes.items():
@@ -153,7 +160,8 @@ def main(argv: list[str] | None = None) -> int:
     reference = None if args.no_reference else make_policy("scripted")
     tasks = [get_task(Suite.MOD, PaperIndex(Suite.MOD, int(i))) for i in args.tasks.split(",")]
     start = time.perf_counter()
-    result = closed_loop_following(policy, tasks, args.inits, reference)
+    result = closed_loop_following(policy, tasks, args.inits, reference,
+                                   progress=lambda line: print(line, flush=True))
     result.update(policy=args.policy, policy_args=args.policy_arg,
                   checkpoint=args.checkpoint or default_checkpoint(args.policy, **kwargs),
                   wall_s=round(time.perf_counter() - start, 1))
