@@ -43,8 +43,11 @@ from typing import Any
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:  # run as a script from anywhere
-    sys.path.insert(0, str(REPO))
+for path in (REPO, REPO / "benchmarks"):  # run as a script from anywhere
+    if str(path) not in sys.path:
+        sys.path.insert(0, str(path))
+
+from policy_options import add_policy_options, policy_from_options  # noqa: E402
 
 
 def window_subtask(dataset: Any, sample: dict[str, Any]) -> tuple[Any, int]:
@@ -197,9 +200,7 @@ def open_loop(policy: Any, data: str | Path, windows: int = 64, history: int = 1
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--policy", default="graphpoint")
-    parser.add_argument("--checkpoint", default=None,
-                        help="default: the policy's own (GraphPoint: the shipped checkpoint)")
+    add_policy_options(parser)
     parser.add_argument("--data", required=True, help="a CoMani HDF5 dataset")
     parser.add_argument("--windows", type=int, default=64)
     parser.add_argument("--history", type=int, default=10, help="frames fed before the chunk")
@@ -211,8 +212,6 @@ def main(argv: list[str] | None = None) -> int:
                              "keys taken from another demonstration's window (does the policy "
                              "use them?); 'objects': its own frames re-rendered with the "
                              "objects where another window's were (images: the same robot)")
-    parser.add_argument("--policy-arg", action="append", default=[],
-                        help="KEY=VALUE for the policy factory, as in comani evaluate")
     parser.add_argument("--require-fit", action="store_true",
                         help="exit 1 unless the chunks are closer to the demonstrations than "
                              "holding the TCP still (scripts/baselines.sh check: a model that "
@@ -220,19 +219,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
     args = parser.parse_args(argv)
 
-    from policies.registry import default_checkpoint, make_policy, parse_policy_args
-
-    kwargs = parse_policy_args(args.policy_arg)
-    if args.checkpoint:
-        kwargs["checkpoint"] = args.checkpoint
-    policy = make_policy(args.policy, **kwargs)
+    policy, checkpoint = policy_from_options(args)
     start = time.perf_counter()
     swap = [key for key in args.swap.split(",") if key]
     result = open_loop(policy, args.data, args.windows, args.history, args.stride, args.seed,
                        swap)
-    result.update(policy=args.policy,
-                  checkpoint=args.checkpoint or default_checkpoint(args.policy, **kwargs),
-                  data=str(args.data),
+    result.update(policy=args.policy, checkpoint=checkpoint, data=str(args.data),
                   policy_args=args.policy_arg,
                   seed=args.seed, wall_s=round(time.perf_counter() - start, 1))
     args.out.mkdir(parents=True, exist_ok=True)
