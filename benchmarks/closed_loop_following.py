@@ -33,8 +33,11 @@ from typing import Any
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:  # run as a script from anywhere
-    sys.path.insert(0, str(REPO))
+for path in (REPO, REPO / "benchmarks"):  # run as a script from anywhere
+    if str(path) not in sys.path:
+        sys.path.insert(0, str(path))
+
+from policy_options import add_policy_options, policy_from_options  # noqa: E402
 
 
 @dataclass(frozen=True)
@@ -47,9 +50,13 @@ class Close:
     patient_at_close: np.ndarray | None = None  # the patient's position at that step
 
 
-def first_close(env: Any, policy: Any, task: Any, init: int, seed: int = 0) -> Close:
-    """Play one episode of ``task`` from initial state ``init`` and note its first close."""
+def first_close(env: Any, policy: Any, task: Any, init: int, seed: int = 0,
+                perception: str | None = None) -> Close:
+    """Play one episode of ``task`` from initial state ``init`` and note its first close. The
+    points are perceived as ``comani evaluate`` would for this policy: with ``perception`` (a
+    ``--perception`` spec; None: the env's own) in the policy's declared point mode."""
     from comani.evaluation.rollout import run_episode
+    from comani.protocol import declarations
 
     patient = task.subtasks[0].patient
     step, seen = env.step, {}
@@ -64,7 +71,9 @@ def first_close(env: Any, policy: Any, task: Any, init: int, seed: int = 0) -> C
 
     env.step = watched
     try:
-        result = run_episode(env, policy, task, init, seed=seed)
+        mode = declarations(policy).point_mode
+        result = run_episode(env, policy, task, init, seed=seed, perception=perception,
+                             point_mode=None if mode == "sample" else mode)
     finally:
         env.step = step
     start = np.array(result.trajectory[0].poses[patient].pos, dtype=float)
@@ -92,23 +101,28 @@ def following_slope(groups: list[list[Close]]) -> dict[str, float | int | None]:
             "patient_spread_m": float(np.sqrt(np.mean(np.sum(p * p, axis=1))))}
 
 
-def closed_loop_following(policy: Any, tasks: list[Any], inits: int,
-                          reference: Any | None = None,
-                          progress: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """The slope (see module doc) of ``policy`` and, if given, of ``reference`` on the same
-    episodes, with each episode's closing point against the reference's; ``progress`` gets a
-    line per task played."""
-    from comani.protocol import STATE_KEYS
+def player_env(player: Any) -> Any:
+    """A CoMani-Mod env taking ``player``'s actions (its ``control``: absolute or delta)."""
     from comani.sim import make_env
 
+    return make_env("mod", control=getattr(player, "control", "absolute"), seed=0)
+
+
+def closed_loop_following(policy: Any, tasks: list[Any], inits: int,
+                          reference: Any | None = None,
+                          progress: Callable[[str], None] | None = None,
+                          perception: str | None = None) -> dict[str, Any]:
+    """The slope (see module doc) of ``policy`` and, if given, of ``reference`` on the same
+    episodes, with each episode's closing point against the reference's; ``progress`` gets a
+    line per task played; ``perception`` is the policy's (see :func:`first_close`)."""
     players = {"policy": policy, **({"reference": reference} if reference is not None else {})}
     closes: dict[str, list[list[Close]]] = {who: [] for who in players}
     for who, player in players.items():
-        with make_env("mod", control=getattr(player, "control", "absolute"), seed=0) as env:
-            env.set_observation_keys(frozenset(getattr(player, "observation_keys", ()))
-                                     | STATE_KEYS)
+        seen_as = perception if who == "policy" else None
+        with player_env(player) as env:
             for task in tasks:
-                closes[who].append([first_close(env, player, task, k) for k in range(inits)])
+                closes[who].append([first_close(env, player, task, k, perception=seen_as)
+                                    for k in range(inits)])
                 if progress is not None:
                     closed = sum(c.tcp is not None for c in closes[who][-1])
                     progress(f"{who}: Mod {task.paper_index.value}, {inits} episodes, "
@@ -117,9 +131,9 @@ def closed_loop_following(policy: Any, tasks: list[Any], inits: int,
                               "following": {}}
     for who, groups in closes.items():
         episodes = [c for g in groups for c in g]
-        result["following"][who] = {**following_slope(groups),
-                       "never_closed": sum(c.tcp is None for c in episodes),
-                       "success_rate": float(np.mean([c.success for c in episodes]))}
+        result["following"][who] = {
+            **following_slope(groups), "never_closed": sum(c.tcp is None for c in episodes),
+            "success_rate": float(np.mean([c.success for c in episodes]))}
     if reference is not None:
         pairs = [(a.tcp, b.tcp) for ga, gb in zip(closes["policy"], closes["reference"],
                                                   strict=True)
@@ -136,35 +150,30 @@ def closed_loop_following(policy: Any, tasks: list[Any], inits: int,
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--policy", default="graphpoint")
-    parser.add_argument("--checkpoint", default=None,
-                        help="default: the policy's own (GraphPoint: the shipped checkpoint)")
+    add_policy_options(parser)
     parser.add_argument("--tasks", default="0,4,8",
                         help="CoMani-Mod paper indices (default: one task per patient)")
     parser.add_argument("--inits", type=int, default=6, help="initial states per task")
     parser.add_argument("--no-reference", action="store_true",
                         help="skip the scripted expert's run on the same episodes")
-    parser.add_argument("--policy-arg", action="append", default=[],
-                        help="KEY=VALUE for the policy factory, as in comani evaluate")
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
     args = parser.parse_args(argv)
 
     from comani.benchmark_results import write_benchmark_result
+    from comani.policy_registry import make_policy
+    from comani.provenance import training_perception
     from comani.tasks import PaperIndex, Suite, get_task
-    from policies.registry import default_checkpoint, make_policy, parse_policy_args
 
-    kwargs = parse_policy_args(args.policy_arg)
-    if args.checkpoint:
-        kwargs["checkpoint"] = args.checkpoint
-    policy = make_policy(args.policy, **kwargs)
+    policy, checkpoint = policy_from_options(args)
+    perception = training_perception(checkpoint)  # as comani evaluate perceives for it
     reference = None if args.no_reference else make_policy("scripted")
     tasks = [get_task(Suite.MOD, PaperIndex(Suite.MOD, int(i))) for i in args.tasks.split(",")]
     start = time.perf_counter()
     result = closed_loop_following(policy, tasks, args.inits, reference,
-                                   progress=lambda line: print(line, flush=True))
-    result.update(policy=args.policy, policy_args=args.policy_arg,
-                  checkpoint=args.checkpoint or default_checkpoint(args.policy, **kwargs),
-                  wall_s=round(time.perf_counter() - start, 1))
+                                   progress=lambda line: print(line, flush=True),
+                                   perception=perception)
+    result.update(policy=args.policy, policy_args=args.policy_arg, checkpoint=checkpoint,
+                  perception=perception or "oracle", wall_s=round(time.perf_counter() - start, 1))
     path = write_benchmark_result("closed_loop_following", result, args.out, tag=args.policy)
     for who, row in result["following"].items():
         name = args.policy if who == "policy" else "scripted expert"

@@ -9,22 +9,24 @@ distance), over all episodes, by outcome, and by patient and outcome.
     python benchmarks/probes/grasp_close.py POLICY CHECKPOINT [INITS_PER_TASK]
 """
 import sys
+from contextlib import ExitStack
 
 import numpy as np
 
 sys.path.insert(0, ".")
 sys.path.insert(0, "benchmarks")
-from closed_loop_following import first_close
+from closed_loop_following import first_close, player_env
 
 from comani.policy_registry import make_policy
-from comani.sim.env import make_env
+from comani.provenance import training_perception
 from comani.tasks import Suite, Task, suite_tasks
 
 
-def offset_at_first_close(env, policy, task: Task, init: int) -> tuple[np.ndarray | None, bool]:
+def offset_at_first_close(env, policy, task: Task, init: int, perception: str | None = None
+                          ) -> tuple[np.ndarray | None, bool]:
     """TCP minus patient position at the step whose command first closes the gripper (None:
     it never closed), and whether the episode succeeded."""
-    close = first_close(env, policy, task, init)
+    close = first_close(env, policy, task, init, perception=perception)
     return (None if close.tcp is None else close.tcp - close.patient_at_close), close.success
 
 
@@ -32,11 +34,13 @@ def main() -> None:
     name, checkpoint = sys.argv[1], sys.argv[2]
     inits = int(sys.argv[3]) if len(sys.argv) > 3 else 2
     players = {"expert": make_policy("scripted"), name: make_policy(name, checkpoint=checkpoint)}
+    seen_as = {"expert": None, name: training_perception(checkpoint)}  # as comani evaluate
     rows = []
-    with make_env("mod") as env:
+    with ExitStack() as stack:  # one env each: a delta-action policy needs its own
+        envs = {who: stack.enter_context(player_env(p)) for who, p in players.items()}
         for task in suite_tasks(Suite.MOD):
             for init in range(inits):
-                found = {who: offset_at_first_close(env, player, task, init)
+                found = {who: offset_at_first_close(envs[who], player, task, init, seen_as[who])
                          for who, player in players.items()}
                 rows.append((task, init, found))
                 (e, _), (o, ok) = found["expert"], found[name]
