@@ -152,7 +152,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_policy_options(parser)
     parser.add_argument("--tasks", default="0,4,8",
-                        help="CoMani-Mod paper indices (default: one task per patient)")
+                        help="CoMani-Mod tasks as comani evaluate takes them, e.g. 0,4,8 or 0-5 "
+                             "(default: one task per patient)")
     parser.add_argument("--inits", type=int, default=6, help="initial states per task")
     parser.add_argument("--no-reference", action="store_true",
                         help="skip the scripted expert's run on the same episodes")
@@ -160,14 +161,20 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     from comani.benchmark_results import write_benchmark_result
+    from comani.errors import CoManiError
     from comani.policy_registry import make_policy
     from comani.provenance import training_perception
-    from comani.tasks import PaperIndex, Suite, get_task
+    from comani.tasks import Suite, parse_task_list
 
+    if args.inits < 1:
+        parser.error(f"--inits {args.inits}: play at least 1 initial state per task")
+    try:  # a bad --tasks fails in one line, before the policy loads
+        tasks = list(parse_task_list(args.tasks, Suite.MOD))
+    except CoManiError as exc:
+        parser.error(f"--tasks {args.tasks!r}: {exc}")
     policy, checkpoint = policy_from_options(args)
     perception = training_perception(checkpoint)  # as comani evaluate perceives for it
     reference = None if args.no_reference else make_policy("scripted")
-    tasks = [get_task(Suite.MOD, PaperIndex(Suite.MOD, int(i))) for i in args.tasks.split(",")]
     start = time.perf_counter()
     result = closed_loop_following(policy, tasks, args.inits, reference,
                                    progress=lambda line: print(line, flush=True),
